@@ -1,0 +1,122 @@
+"""The simplified model, Eq. (7), written so that a computer can use it.
+
+Multiplying Eq. (7) by (N + 1 - n) gives
+
+    K theta'' = W g(theta, theta'),     g_n = sin(theta_n - phi) - rho |theta'_n| theta'_n,
+    K[n, i] = (1 + (-1)^(i+n) J) (N + 1 - max(i, n)),     W = diag(N + 1 - n),
+
+with layers n = 1..N (index 0 = bottom layer in arrays). K is constant, symmetric positive
+definite: K = L^T L + J (L D)^T (L D), L the lower-triangular matrix of ones, D = diag((-1)^n),
+so K v = revcumsum(cumsum(v)) + J D revcumsum(cumsum(D v)) costs O(N).
+
+Conventions (checked against the paper, see README): the potential energy is
+U = + sum_n (N+1-n) cos(theta_n - phi) (the printed Eq. (4) has the wrong sign); the top of a
+bump is theta = phi; downhill flow has theta' < 0: a grain goes from +phi_s (just after
+re-indexing) down to -phi_s, then re-indexes onto the next grain (theta jumps to +phi_s,
+k_n += 1). The trap is the re-indexing point theta = +-phi_s itself: there the force jumps from
+-sin(phi_s + phi) (the -phi_s side) to sin(phi_s - phi) (the +phi_s side), both pointing into
+the kink when |phi| < phi_s. All angles in radians, times in (d/g)^1/2.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "chain_matrix", "weights", "alternating", "k_matvec", "kinetic_energy", "potential_energy",
+    "energy", "dissipation_rate", "force", "averaged_force", "trap_bounds", "lambda_max",
+    "displacement", "hop_drop",
+]
+
+
+def weights(N: int, dtype=None) -> jax.Array:
+    """W_n = N + 1 - n, the number of grains at and above layer n (n = 1..N)."""
+    return jnp.arange(N, 0, -1, dtype=dtype or jnp.result_type(float))
+
+
+def alternating(N: int, dtype=None) -> jax.Array:
+    """D_n = (-1)^n for n = 1..N."""
+    return jnp.where(jnp.arange(1, N + 1) % 2 == 0, 1.0, -1.0).astype(dtype or jnp.result_type(float))
+
+
+def chain_matrix(N: int, J) -> jax.Array:
+    """K[n, i] = (1 + (-1)^(i+n) J) (N + 1 - max(i, n)): the constant inertia of Eq. (7)."""
+    n = jnp.arange(1, N + 1)
+    sign = jnp.where((n[:, None] + n[None, :]) % 2 == 0, 1.0, -1.0)
+    depth = (N + 1 - jnp.maximum(n[:, None], n[None, :])).astype(jnp.result_type(float))
+    return (1.0 + sign * J) * depth
+
+
+def _revcumsum(x):
+    return jnp.flip(jnp.cumsum(jnp.flip(x, -1), -1), -1)
+
+
+def k_matvec(v: jax.Array, J) -> jax.Array:
+    """K v in O(N): L^T L v + J D L^T L D v (L = lower-triangular ones)."""
+    D = alternating(v.shape[-1], v.dtype)
+    return _revcumsum(jnp.cumsum(v, -1)) + J * D * _revcumsum(jnp.cumsum(D * v, -1))
+
+
+def kinetic_energy(omega: jax.Array, J) -> jax.Array:
+    """T = 1/2 theta'^T K theta' = 1/2 (|L theta'|^2 + J |L D theta'|^2) (translation + spin)."""
+    D = alternating(omega.shape[-1], omega.dtype)
+    return 0.5 * (jnp.sum(jnp.cumsum(omega, -1) ** 2, -1) + J * jnp.sum(jnp.cumsum(D * omega, -1) ** 2, -1))
+
+
+def hop_drop(phi, phi_s):
+    """Height (per unit weight) a layer loses in one forward re-indexing: 2 sin(phi_s) sin(phi)."""
+    return 2.0 * jnp.sin(phi_s) * jnp.sin(phi)
+
+
+def potential_energy(theta, k, phi, phi_s):
+    """U = sum_n W_n [cos(theta_n - phi) - 2 sin(phi_s) sin(phi) k_n], continuous across
+    re-indexing (k_n = net forward re-indexings of layer n)."""
+    W = weights(theta.shape[-1], theta.dtype)
+    return jnp.sum(W * (jnp.cos(theta - phi) - hop_drop(phi, phi_s) * k), -1)
+
+
+def energy(theta, omega, k, phi, phi_s, J):
+    """E = T + U - 2 sin(phi_s) sin(phi) sum (N+1-n) k_n. Never increases in the exact dynamics."""
+    return kinetic_energy(omega, J) + potential_energy(theta, k, phi, phi_s)
+
+
+def dissipation_rate(omega, rho):
+    """rho sum_n (N+1-n) |theta'_n|^3 = -dE/dt of Eq. (7) (energy per time unit)."""
+    W = weights(omega.shape[-1], omega.dtype)
+    return rho * jnp.sum(W * jnp.abs(omega) ** 3, -1)
+
+
+def force(theta, omega, phi, rho):
+    """g_n = sin(theta_n - phi) - rho |theta'_n| theta'_n (per unit weight of the layers above)."""
+    return jnp.sin(theta - phi) - rho * jnp.abs(omega) * omega
+
+
+def averaged_force(theta, omega, phi, phi_s, rho):
+    """No-trap model: sin(theta - phi) replaced by its mean over a cell, -sin(phi_s) sin(phi)/phi_s."""
+    return -jnp.sin(phi_s) * jnp.sin(phi) / phi_s * jnp.ones_like(theta) - rho * jnp.abs(omega) * omega
+
+
+def trap_bounds(phi, phi_s):
+    """(lower, upper) = (-sin(phi_s + phi), sin(phi_s - phi)): the one-sided forces at a trap.
+    A layer held at rest stays held while the force the chain asks of it lies inside."""
+    return -jnp.sin(phi_s + phi), jnp.sin(phi_s - phi)
+
+
+def lambda_max(N: int, J) -> float:
+    """Largest eigenvalue of K^-1 W (concrete; used for the stability estimate)."""
+    K = np.asarray(chain_matrix(N, float(J)), dtype=np.float64)
+    W = np.arange(N, 0, -1, dtype=np.float64)
+    # K^-1 W is similar to W^1/2 K^-1 W^1/2 (symmetric): use eigvalsh.
+    Ws = np.sqrt(W)
+    Kinv = np.linalg.inv(K)
+    return float(np.linalg.eigvalsh(Ws[:, None] * Kinv * Ws[None, :]).max())
+
+
+def displacement(theta, k, phi_s):
+    """Downhill position of grain n relative to grain n-1: x_n = 2 sin(phi_s) k_n - sin(theta_n).
+
+    Continuous in time (the exact projection of Eq. (1), no cos ~ 1), so the mean relative
+    velocity over a window is its increment divided by the window's length."""
+    return 2.0 * jnp.sin(phi_s) * k - jnp.sin(theta)

@@ -1,0 +1,213 @@
+"""Validated, immutable parameters of the layered pile and of a run.
+
+Units: grain diameter d, grain mass m and gravity g are 1, so times are in (d/g)^1/2,
+velocities in (g d)^1/2.  Angles are **degrees at the user's edge** (``Params.from_degrees``,
+``RunSpec`` durations are plain time units) and **radians inside** (the fields of ``Params``).
+
+``Params`` is an ``equinox.Module``: its float fields are pytree leaves, so one object works
+under ``jit``, ``vmap`` (e.g. over ``phi``) and ``grad``; ``N`` is static (it fixes shapes).
+Validation runs whenever the values are concrete Python/NumPy numbers; traced values (inside
+``jit``/``vmap``/``grad``) are not checked, because they cannot be.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Literal
+
+import equinox as eqx
+import jax
+import numpy as np
+
+__all__ = ["Params", "RunSpec", "REFERENCE", "validate_finite", "dt_stability_limit"]
+
+
+def _concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def validate_finite(name: str, value, lo=None, hi=None, *, lo_open=False, hi_open=False, unit=""):
+    """Raise ``ValueError`` naming ``name``, its value and the allowed range when the value
+    is not finite or lies outside [lo, hi] (open ends where asked). Traced values pass."""
+    if not _concrete(value):
+        return
+    arr = np.asarray(value, dtype=float)
+    lo_s = "-inf" if lo is None else f"{lo:g}"
+    hi_s = "inf" if hi is None else f"{hi:g}"
+    rng = f"{'(' if lo_open or lo is None else '['}{lo_s}, {hi_s}{')' if hi_open or hi is None else ']'}"
+    shown = arr.tolist() if arr.ndim else float(arr)
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} = {shown}{unit} is not finite; allowed range {rng}{unit}")
+    bad = np.zeros(arr.shape, bool)
+    if lo is not None:
+        bad |= (arr <= lo) if lo_open else (arr < lo)
+    if hi is not None:
+        bad |= (arr >= hi) if hi_open else (arr > hi)
+    if np.any(bad):
+        raise ValueError(f"{name} = {shown}{unit} is outside the allowed range {rng}{unit}")
+
+
+class Params(eqx.Module):
+    """Physical parameters of Eq. (7). Angles in **radians**.
+
+    Fields:
+        N: number of moving layers (int >= 1; layer 1 lies on the fixed rough bottom, layer N
+           is the free surface). Static: it fixes array shapes.
+        phi: incline angle, radians, in (-pi/2, pi/2).
+        phi_s: static angle, radians, in (0, pi/2); grains of a layer are 2 sin(phi_s) apart.
+        rho: restitution (quadratic friction) coefficient, >= 0.
+        J: moment of inertia of a grain about its diameter (units m d^2), >= 0.
+
+    Use ``Params.from_degrees(N=50, phi=24.0)`` at the user's edge; defaults are the paper's
+    reference case (rho = 1, phi_s = 40 deg, J = 0.5, N = 50).
+    """
+
+    N: int = eqx.field(static=True)
+    phi: float | jax.Array
+    phi_s: float | jax.Array
+    rho: float | jax.Array
+    J: float | jax.Array
+
+    def __check_init__(self):
+        if not isinstance(self.N, (int, np.integer)) or isinstance(self.N, bool) or self.N < 1:
+            raise ValueError(f"N = {self.N!r} must be an integer >= 1 (number of moving layers)")
+        validate_finite("phi", _deg(self.phi), -90.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
+        validate_finite("phi_s", _deg(self.phi_s), 0.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
+        validate_finite("rho", self.rho, 0.0, None)
+        validate_finite("J", self.J, 0.0, None)
+
+    @classmethod
+    def from_degrees(cls, N: int = 50, phi: float = 24.0, phi_s: float = 40.0, rho: float = 1.0,
+                     J: float = 0.5) -> "Params":
+        """Build from angles in **degrees** (phi, phi_s); the object stores radians."""
+        validate_finite("phi", phi, -90.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
+        validate_finite("phi_s", phi_s, 0.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
+        return cls(N=int(N) if isinstance(N, (int, np.integer)) and not isinstance(N, bool) else N,
+                   phi=_rad(phi), phi_s=_rad(phi_s), rho=rho, J=J)
+
+    @property
+    def phi_deg(self):
+        return _deg(self.phi)
+
+    @property
+    def phi_s_deg(self):
+        return _deg(self.phi_s)
+
+    def replace(self, **changes) -> "Params":
+        """A copy with some fields changed (radians)."""
+        fields = dict(N=self.N, phi=self.phi, phi_s=self.phi_s, rho=self.rho, J=self.J)
+        fields.update(changes)
+        return Params(**fields)
+
+
+def _deg(x):
+    if _concrete(x):
+        return np.degrees(np.asarray(x, dtype=float)) if np.ndim(x) else math.degrees(float(x))
+    return x * (180.0 / math.pi)
+
+
+def _rad(x):
+    if _concrete(x):
+        return np.radians(np.asarray(x, dtype=float)) if np.ndim(x) else math.radians(float(x))
+    return x * (math.pi / 180.0)
+
+
+REFERENCE = dict(N=50, phi=24.0, phi_s=40.0, rho=1.0, J=0.5)
+"""The paper's reference case (angles in degrees)."""
+
+
+def dt_stability_limit(params: Params, omega_scale: float = 1.0) -> float:
+    """Estimated largest stable fixed step (time units) of explicit RK4 for Eq. (7).
+
+    Two limits, from the linearisation of K theta'' = W g: the trap oscillations
+    (eigenvalues +-i sqrt(lambda), lambda <= lambda_max of K^-1 W; RK4 is stable on the
+    imaginary axis up to |h omega| < 2.83) and the quadratic friction (real eigenvalue
+    -2 rho |theta'| lambda; RK4 is stable on the real axis up to 2.78). ``omega_scale`` is the
+    largest |theta'| expected (rad per time unit); the averaged model's terminal rate is used
+    when it is larger. Concrete parameters only.
+    """
+    from .model import lambda_max  # local import: model imports params
+
+    lam = float(lambda_max(params.N, float(params.J)))
+    rho = float(params.rho)
+    phi, phi_s = float(params.phi), float(params.phi_s)
+    w_avg = math.sqrt(max(math.sin(phi_s) * abs(math.sin(phi)) / phi_s, 0.0) / rho) if rho > 0 else 0.0
+    w = max(omega_scale, w_avg)
+    limit = 2.83 / math.sqrt(lam)
+    if rho > 0:
+        limit = min(limit, 2.78 / (2.0 * rho * w * lam))
+    return limit
+
+
+Start = Literal["random", "rest"]
+Method = Literal["stickslip", "naive"]
+Model = Literal["trap", "averaged"]
+
+
+class RunSpec(eqx.Module):
+    """How to run: step, durations, initial condition, method. All static (Python values).
+
+    Fields:
+        dt: fixed macro step, time units (d/g)^1/2, > 0 and below the stability limit.
+        t_transient: time discarded before averaging (>= 0).
+        t_average: averaging window (>= 0).
+        start: ``"random"`` (seeded; theta_n ~ U(-phi_s, phi_s), theta'_n ~ -omega0 U(0, 1)) or
+            ``"rest"`` (every layer in its trap, zero velocity).
+        seed: integer seed of the random start (replica r uses ``fold_in(seed, r)``).
+        replicas: number of independent replicas (>= 1).
+        method: ``"stickslip"`` (default, accurate: located crossings, held traps) or ``"naive"``
+            (diffrax fixed-step RK4, angles wrapped after each step).
+        model: ``"trap"`` (Eq. (7)) or ``"averaged"`` (sin(theta - phi) replaced by its mean over
+            a cell: no traps; the paper's conclusion).
+        omega0: scale of the random initial angular velocities, rad per time unit.
+        v_catch: a layer reaching its trap with |theta'| <= v_catch is caught (comes to rest)
+            instead of oscillating with vanishing amplitude; rad per time unit. The energy it
+            removes is counted as dissipated.
+        batches: number of batch means over the averaging window (error bars of one run).
+        chunk: grid steps per chunk (energy check, P refresh, blow-up check).
+    """
+
+    dt: float = 0.01
+    t_transient: float = 100.0
+    t_average: float = 1000.0
+    start: str = "random"
+    seed: int = 0
+    replicas: int = 1
+    method: str = "stickslip"
+    model: str = "trap"
+    omega0: float = 1.0
+    v_catch: float = 1e-3
+    batches: int = 10
+    chunk: int = 100
+
+    def __check_init__(self):
+        validate_finite("dt", self.dt, 0.0, None, lo_open=True)
+        validate_finite("t_transient", self.t_transient, 0.0, None)
+        validate_finite("t_average", self.t_average, 0.0, None)
+        validate_finite("omega0", self.omega0, 0.0, None)
+        validate_finite("v_catch", self.v_catch, 0.0, None)
+        if self.start not in ("random", "rest"):
+            raise ValueError(f"start = {self.start!r} must be one of 'random', 'rest'")
+        if self.method not in ("stickslip", "naive"):
+            raise ValueError(f"method = {self.method!r} must be one of 'stickslip', 'naive'")
+        if self.model not in ("trap", "averaged"):
+            raise ValueError(f"model = {self.model!r} must be one of 'trap', 'averaged'")
+        for name in ("replicas", "batches", "chunk"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} = {v!r} must be an integer >= 1")
+        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool):
+            raise ValueError(f"seed = {self.seed!r} must be an integer")
+
+    def n_steps(self, duration: float) -> int:
+        """Number of dt steps in ``duration`` (rounded to the nearest whole step)."""
+        return int(round(duration / self.dt))
+
+    def check_stable(self, params: Params) -> None:
+        """Raise ``ValueError`` when dt exceeds the estimated RK4 stability limit."""
+        lim = dt_stability_limit(params, self.omega0)
+        if self.dt > lim:
+            raise ValueError(
+                f"dt = {self.dt:g} is above the estimated stability limit {lim:.4g} for N = {params.N}, "
+                f"rho = {float(params.rho):g}, J = {float(params.J):g}; allowed range (0, {lim:.4g}]"
+            )

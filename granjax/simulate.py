@@ -1,0 +1,386 @@
+"""Drivers: one configuration, a vmapped batch (angles x parameters x replicas), long runs in
+chunks so that memory stays flat.
+
+Layers of the API:
+
+* ``run_pile(params, key, run)``: a pure, traceable function of the parameters (jit, vmap,
+  grad): returns the per-replica marks and energies. Lengths are static Python ints.
+* ``simulate(params, run)`` / ``sweep(params, phis_deg, run)``: the user's edge (degrees in,
+  numpy out), one compilation per shape, a progress bar for long runs, blow-ups raised as
+  ``SimulationError`` with a hint, never returned as NaN.
+
+Angles: ``Params`` holds radians; ``sweep`` takes degrees. Times in (d/g)^1/2.
+"""
+
+from __future__ import annotations
+
+import math
+import sys as _sys
+import time
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from . import model, naive, stickslip
+from .observables import summarize
+from .params import Params, RunSpec, validate_finite
+from .system import PileState, System, make_system
+
+__all__ = ["SimulationError", "Result", "initial_state", "run_pile", "simulate", "sweep",
+           "enable_x64"]
+
+
+class SimulationError(RuntimeError):
+    """A run became non-finite, too fast for its step, or stalled."""
+
+
+def enable_x64() -> None:
+    """Turn on float64 in JAX (``jax.config.update("jax_enable_x64", True)``).
+
+    granjax never flips this flag by itself on import; the CLI calls this explicitly.
+    float64 is the reference precision; float32 runs work but are not the reference."""
+    jax.config.update("jax_enable_x64", True)
+
+
+def _dtype():
+    return jnp.result_type(float)
+
+
+# ------------------------------------------------------------------------ initial conditions
+
+def initial_state(sys: System, key, run: RunSpec, loop_kind: str = "lax") -> PileState:
+    """``random``: theta_n ~ U(-phi_s, phi_s), theta'_n ~ -omega0 U(0, 1) (downhill), nothing
+    held. ``rest``: every layer in its trap (theta_n = -phi_s, theta'_n = 0), held (no-trap
+    model: nothing can be held, so it starts at theta = -phi_s with zero velocity, free)."""
+    N, dtype = sys.N, _dtype()
+    if run.start == "random":
+        k1, k2 = jax.random.split(key)
+        theta = jax.random.uniform(k1, (N,), dtype, -1.0, 1.0) * sys.phi_s
+        omega = -run.omega0 * jax.random.uniform(k2, (N,), dtype)
+        held = jnp.zeros(N, bool)
+    else:
+        theta = -sys.phi_s * jnp.ones(N, dtype)
+        omega = jnp.zeros(N, dtype)
+        held = jnp.full(N, sys.trap)
+    st = stickslip.init_state(sys, theta, omega, held, loop_kind)
+    if run.method == "naive":
+        st = eqx.tree_at(lambda s: (s.held, s.P), st, (jnp.zeros(N, bool), jnp.zeros((N, N), dtype)))
+    return st
+
+
+# ------------------------------------------------------------------------ chunked advance
+
+class _Carry(eqx.Module):
+    st: PileState
+    e_prev: jax.Array
+    max_rise: jax.Array
+    bad: jax.Array  # non-finite, or |theta'| dt > phi_s (the step no longer resolves a cell)
+
+
+def _advance_chunk(sys: System, c: _Carry, n, run: RunSpec, loop_kind: str) -> _Carry:
+    if run.method == "naive":
+        st = naive.advance(sys, c.st, n, run.dt)
+    else:
+        st = stickslip.advance(sys, c.st, n, run.dt, run.v_catch, loop_kind)
+        st = stickslip.refresh(sys, st, loop_kind)
+    e = sys.energy(st.theta, st.omega, st.k)
+    finite = jnp.all(jnp.isfinite(st.theta)) & jnp.all(jnp.isfinite(st.omega)) & jnp.isfinite(e)
+    too_fast = jnp.max(jnp.abs(st.omega)) * run.dt > sys.phi_s
+    return _Carry(st=st, e_prev=e, max_rise=jnp.maximum(c.max_rise, e - c.e_prev),
+                  bad=c.bad | ~finite | too_fast)
+
+
+def _advance(sys: System, c: _Carry, n_steps, run: RunSpec, loop_kind: str) -> _Carry:
+    """Advance by n_steps grid steps in chunks of ``run.chunk`` with a check after each.
+    n_steps may be traced (one compilation for every length) or a Python int (scan: reverse-
+    mode differentiable with loop_kind='checkpointed')."""
+    full, rem = n_steps // run.chunk, n_steps % run.chunk
+    c = jax.lax.fori_loop(0, full, lambda i, cc: _advance_chunk(sys, cc, run.chunk, run, loop_kind), c)
+    return _advance_chunk(sys, c, rem, run, loop_kind)
+
+
+def _start(sys: System, key, run: RunSpec, loop_kind: str) -> _Carry:
+    st = initial_state(sys, key, run, loop_kind)
+    e = sys.energy(st.theta, st.omega, st.k)
+    return _Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype), bad=jnp.array(False))
+
+
+def _marks(sys: System, c: _Carry):
+    return sys.displacement(c.st.theta, c.st.k)
+
+
+def batch_lengths(run: RunSpec) -> list[int]:
+    """Steps in each batch of the averaging window (they differ by at most one)."""
+    n = run.n_steps(run.t_average)
+    B = min(run.batches, n) if n > 0 else 1
+    return [n // B + (1 if b < n % B else 0) for b in range(B)]
+
+
+def run_pile(params: Params, key, run: RunSpec, loop_kind: str = "lax") -> dict:
+    """Traceable run of one replica: transient, then the averaging window in batches.
+
+    Returns arrays: ``marks`` (B + 1, N) displacements at the batch boundaries, ``k0``/``k1``
+    hop counts at the window's ends, ``energy_start``, ``energy_end``, ``dissipated``,
+    ``max_energy_rise``, ``bad``, ``stalled``, counters. Use under jit/vmap/grad
+    (loop_kind='checkpointed' for reverse mode)."""
+    sys = make_system(params, trap=run.model == "trap", dtype=_dtype())
+    c = _start(sys, key, run, loop_kind)
+    e0 = c.e_prev
+    c = _advance(sys, c, run.n_steps(run.t_transient), run, loop_kind)
+    marks, k0 = [_marks(sys, c)], c.st.k
+    for nb in batch_lengths(run):
+        c = _advance(sys, c, nb, run, loop_kind)
+        marks.append(_marks(sys, c))
+    return _outputs(sys, c, e0, jnp.stack(marks), k0)
+
+
+def _outputs(sys, c: _Carry, e0, marks, k0):
+    st = c.st
+    return dict(marks=marks, k0=k0, k1=st.k, energy_start=e0, energy_end=c.e_prev,
+                dissipated=st.dissipated, max_energy_rise=c.max_rise, bad=c.bad,
+                stalled=st.stalled, n_hops=st.n_hops, n_catches=st.n_catches,
+                n_slips=st.n_slips, n_iter=st.n_iter, steps=st.step, t=st.t,
+                theta=st.theta, omega=st.omega, held=st.held)
+
+
+# ------------------------------------------------------------------------ the user's edge
+
+@dataclass
+class Result:
+    """Statistics of one parameter set (numpy / Python numbers; angles in degrees)."""
+
+    params: dict
+    run: dict
+    stats: dict
+    raw: dict = field(repr=False)
+    wall_s: float = 0.0
+    compile_s: float = 0.0
+
+    def __getitem__(self, k):
+        return self.stats[k]
+
+    def to_json(self) -> dict:
+        """The CLI's JSON object (lists and floats; NaN as None)."""
+        s = self.stats
+        out = {k: _json(s[k]) for k in ("v_mean", "v_mean_err", "Q", "E", "H_b", "H_b_err",
+                                        "Gamma_b", "Gamma_b_err", "H_s", "H_s_err", "Gamma_s",
+                                        "Gamma_s_err", "Q_err", "E_err")}
+        raw = self.raw
+        out.update(
+            hops=_json(np.sum(raw["k1"] - raw["k0"], axis=0).astype(int)),
+            energy_start=_json(np.sum(raw["energy_start"])),
+            energy_end=_json(np.sum(raw["energy_end"])),
+            dissipated=_json(np.sum(raw["dissipated"])),
+            max_energy_rise=_json(np.sum(np.maximum(raw["max_energy_rise"], 0.0))),
+            steps=int(np.max(raw["steps"])),
+            sub_steps=int(np.sum(raw["n_iter"])),
+            crossings=int(np.sum(raw["n_hops"])),
+            catches=int(np.sum(raw["n_catches"])),
+            slips=int(np.sum(raw["n_slips"])),
+            error_source=s["error_source"],
+            wall_s=self.wall_s, compile_s=self.compile_s)
+        out.update({k: _json(v) for k, v in self.params.items()})
+        out.update({k: _json(v) for k, v in self.run.items()})
+        return out
+
+
+def _json(x):
+    if isinstance(x, (np.ndarray, jax.Array)):
+        x = np.asarray(x)
+        if x.ndim == 0:
+            return _json(x.item())
+        return [_json(v) for v in x.tolist()]
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    if isinstance(x, np.integer):
+        return int(x)
+    return x
+
+
+class _Progress:
+    """A minimal progress bar on stderr (no dependency)."""
+
+    def __init__(self, total: int, label: str, enabled: bool):
+        self.total, self.label, self.enabled = max(total, 1), label, enabled
+        self.done, self.t0 = 0, time.perf_counter()
+
+    def update(self, n: int):
+        self.done += n
+        if not self.enabled:
+            return
+        frac = min(self.done / self.total, 1.0)
+        el = time.perf_counter() - self.t0
+        eta = el / frac - el if frac > 0 else float("nan")
+        bar = "#" * int(30 * frac)
+        _sys.stderr.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}%  {el:6.1f}s elapsed, ~{eta:6.1f}s left")
+        _sys.stderr.flush()
+
+    def close(self):
+        if self.enabled:
+            _sys.stderr.write("\n")
+            _sys.stderr.flush()
+
+
+def _broadcast_params(params: Params, size: int) -> Params:
+    f = lambda x: jnp.broadcast_to(jnp.asarray(x, _dtype()), (size,))
+    return Params(N=params.N, phi=f(params.phi), phi_s=f(params.phi_s), rho=f(params.rho), J=f(params.J))
+
+
+@eqx.filter_jit
+def _start_batch(params: Params, keys, run: RunSpec):
+    def one(p, key):
+        sys = make_system(p, trap=run.model == "trap", dtype=_dtype())
+        return _start(sys, key, run, "lax")
+    return jax.vmap(one)(params, keys)
+
+
+@eqx.filter_jit
+def _advance_batch(params: Params, carry: _Carry, n_steps, run: RunSpec):
+    def one(p, c):
+        sys = make_system(p, trap=run.model == "trap", dtype=_dtype())
+        return _advance(sys, c, n_steps, run, "lax")
+    return jax.vmap(one)(params, carry)
+
+
+@eqx.filter_jit
+def _marks_batch(params: Params, carry: _Carry):
+    return jax.vmap(lambda p, c: model.displacement(c.st.theta, c.st.k, p.phi_s))(params, carry)
+
+
+def _check_inputs(params: Params, run: RunSpec):
+    if jnp.result_type(float) != jnp.float64:
+        warnings.warn("granjax is running in float32 (JAX's default). float64 is the reference "
+                      "precision: call granjax.enable_x64() before creating arrays.", stacklevel=3)
+    leaves = [np.asarray(getattr(params, n), dtype=float) for n in ("phi", "phi_s", "rho", "J")]
+    for phi, phi_s, rho, J in zip(*[np.atleast_1d(x).ravel() for x in np.broadcast_arrays(*leaves)]):
+        run.check_stable(Params(N=params.N, phi=phi, phi_s=phi_s, rho=rho, J=J))
+
+
+def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, label="simulate"):
+    """Run every parameter set of a batched ``Params`` (leaves of shape (A,)) with
+    ``run.replicas`` replicas each, as one vmapped computation. Returns the raw per-run arrays
+    with a leading (A, R) shape, the wall time (integration only) and the compile time."""
+    A = int(np.size(np.asarray(params.phi)))
+    R = run.replicas
+    flat = _broadcast_params(params, A)
+    flat = jax.tree_util.tree_map(lambda x: jnp.repeat(x, R), flat)  # (A*R,)
+    base = jax.random.PRNGKey(run.seed)
+    keys = jnp.stack([jax.random.fold_in(base, r) for r in range(R)] * A)
+    n_tr = run.n_steps(run.t_transient)
+    lengths = batch_lengths(run)
+    total = n_tr + sum(lengths)
+    show = progress if progress is not None else (_sys.stderr.isatty() and total * A * R > 2e5)
+    bar = _Progress(total, label, show)
+
+    # Compile once (n_steps is a traced argument): time it on a zero-length advance.
+    t0 = time.perf_counter()
+    carry = _start_batch(flat, keys, run)
+    carry = _advance_batch(flat, carry, jnp.asarray(0), run)
+    marks = _marks_batch(flat, carry)
+    jax.block_until_ready(marks)
+    compile_s = time.perf_counter() - t0
+    e0 = carry.e_prev
+
+    t0 = time.perf_counter()
+    piece = max(run.chunk * 10, 1)
+
+    def go(c, n):
+        while n > 0:
+            m = min(piece, n)
+            c = _advance_batch(flat, c, jnp.asarray(m), run)
+            jax.block_until_ready(c.e_prev)
+            bar.update(m)
+            _raise_if_bad(c, A, R, params, run, partial=True)
+            n -= m
+        return c
+
+    carry = go(carry, n_tr)
+    marks, k0 = [_marks_batch(flat, carry)], carry.st.k
+    for nb in lengths:
+        carry = go(carry, nb)
+        marks.append(_marks_batch(flat, carry))
+    jax.block_until_ready(marks)
+    wall_s = time.perf_counter() - t0
+    bar.close()
+    raw = _outputs(None, carry, e0, jnp.stack(marks, axis=1), k0)
+    raw = {k: np.asarray(v).reshape((A, R) + np.shape(v)[1:]) for k, v in raw.items()}
+    _raise_if_bad(carry, A, R, params, run, partial=False)
+    return raw, wall_s, compile_s
+
+
+def _raise_if_bad(carry: _Carry, A, R, params, run: RunSpec, partial: bool):
+    bad = np.asarray(carry.bad).reshape(A, R)
+    stalled = np.asarray(carry.st.stalled).reshape(A, R)
+    if bad.any() or stalled.any():
+        a, r = np.argwhere(bad | (stalled > 0))[0]
+        phi = np.degrees(np.atleast_1d(np.asarray(params.phi, dtype=float)))
+        phi_a = phi[a] if phi.size > 1 else phi[0]
+        t = float(np.asarray(carry.st.t).reshape(A, R)[a, r])
+        if bad[a, r]:
+            raise SimulationError(
+                f"the run at phi = {phi_a:g} deg (replica {r}) blew up near t = {t:g}: a state became "
+                f"non-finite or |theta'| dt exceeded phi_s (dt = {run.dt:g}). Use a smaller --dt.")
+        raise SimulationError(
+            f"the run at phi = {phi_a:g} deg (replica {r}) stalled near t = {t:g}: more than "
+            f"{stickslip.MAX_ITER_PER_STEP} events per step. Use a smaller --dt or a larger v_catch.")
+
+
+def _param_echo(params: Params, a: int | None = None) -> dict:
+    g = lambda x: float(np.atleast_1d(np.asarray(x, dtype=float))[0 if a is None else a]) \
+        if np.ndim(x) else float(x)
+    return dict(N=params.N, phi=math.degrees(g(params.phi)), phi_s=math.degrees(g(params.phi_s)),
+                rho=g(params.rho), J=g(params.J))
+
+
+def _run_echo(run: RunSpec) -> dict:
+    return dict(dt=run.dt, t_transient=run.n_steps(run.t_transient) * run.dt,
+                t_average=run.n_steps(run.t_average) * run.dt, start=run.start, seed=run.seed,
+                replicas=run.replicas, method=run.method, model=run.model, v_catch=run.v_catch,
+                omega0=run.omega0, batches=len(batch_lengths(run)))
+
+
+def _stats(raw_a: dict, run: RunSpec) -> dict:
+    durations = np.array(batch_lengths(run), float) * run.dt
+    return summarize(raw_a["marks"], durations)
+
+
+def simulate(params: Params, run: RunSpec | None = None, *, progress: bool | None = None) -> Result:
+    """Simulate one parameter set (``run.replicas`` replicas, one compilation).
+
+    ``params`` in radians (``Params.from_degrees`` at the edge). Returns a ``Result`` whose
+    ``stats`` hold v_mean (bottom layer first, (g d)^1/2), Q, E, H_b, Gamma_b, H_s, Gamma_s
+    with standard errors, and whose ``to_json()`` is the CLI's object."""
+    run = run or RunSpec()
+    if np.ndim(params.phi) != 0:
+        raise ValueError("simulate takes one parameter set; use sweep for several angles")
+    _check_inputs(params, run)
+    raw, wall, comp = run_batch(params, run, progress=progress)
+    raw0 = {k: v[0] for k, v in raw.items()}
+    return Result(params=_param_echo(params), run=_run_echo(run), stats=_stats(raw0, run),
+                  raw=raw0, wall_s=wall, compile_s=comp)
+
+
+def sweep(params: Params, phis_deg, run: RunSpec | None = None, *, progress: bool | None = None):
+    """Simulate ``params`` at each angle of ``phis_deg`` (degrees) as one vmapped batch.
+
+    Returns (list of ``Result``, wall_s, compile_s)."""
+    run = run or RunSpec()
+    phis = np.asarray(phis_deg, dtype=float).ravel()
+    if phis.size == 0:
+        raise ValueError("phi-range is empty: no angle to simulate")
+    validate_finite("phi", phis, -90.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
+    batched = Params(N=params.N, phi=np.radians(phis), phi_s=params.phi_s, rho=params.rho, J=params.J)
+    _check_inputs(batched, run)
+    raw, wall, comp = run_batch(batched, run, progress=progress, label="sweep")
+    results = []
+    for a in range(phis.size):
+        raw_a = {k: v[a] for k, v in raw.items()}
+        results.append(Result(params=_param_echo(batched, a), run=_run_echo(run),
+                              stats=_stats(raw_a, run), raw=raw_a, wall_s=wall, compile_s=comp))
+    return results, wall, comp

@@ -1,0 +1,344 @@
+"""The accurate integrator: RK4 on smooth pieces, located trap crossings, held traps.
+
+In the unwrapped angle the potential of Eq. (7) is continuous but V-shaped at every
+re-indexing point theta = +-phi_s: the force jumps there, so the model is a nonsmooth
+(Filippov) system with stick-slip. One *iteration* of this scheme advances the pile from its
+time t towards the next grid time (step + 1) dt and stops at the first event inside:
+
+1. A trial classical RK4 step of the smooth continuation (the force of the current cell, no
+   wrapping inside the step; held layers frozen: theta''_H = 0, the free layers obey
+   K_FF theta''_F = W_F g_F). k1 is the previous end-point evaluation, so a step costs
+   4 right-hand sides.
+2. Crossings of free layers through +-phi_s are located on the quintic Hermite interpolant
+   of theta (theta, theta', theta'' at both ends: O(h^6) in theta, O(h^5) in theta'), by
+   sampling, bisection and Newton; the last Newton step carries the gradient, so the event
+   time is differentiable (implicit function theorem).
+3. Slips of held layers: the force the chain asks of a held layer, r = (K theta'')_n / W_n,
+   must stay inside the trap's bounds [-sin(phi_s + phi), sin(phi_s - phi)]; the time it
+   leaves them is located by linear interpolation between the ends of the step.
+4. At the earliest event the state is read off the interpolant and the event applied:
+   * a crossing with |theta'| > v_catch (or any crossing in the no-trap model) re-indexes the
+     layer (theta -> -theta, k += +-1); the force jumps, the velocity does not;
+   * a crossing with |theta'| <= v_catch *catches* the layer: the velocities are projected
+     onto theta'_n = 0 in the kinetic-energy metric (an inelastic event; the energy
+     1/2 theta'_n^2 / P_nn it removes is added to the dissipated total) and n joins the held
+     set. This is how a grain oscillating in its trap with vanishing amplitude comes to rest
+     instead of chattering (each bounce takes a time ~ |theta'| / |theta''|);
+   * a slip releases the held layer on the side its force points to.
+   Then the small complementarity problem of the held set is settled: while some held layer's
+   force lies outside its bounds (by more than ``SLIP_MARGIN``), the worst one is released.
+5. The constrained inverse P = (K_FF)^-1 is kept by rank-one updates when a layer is caught
+   or released (O(N^2)) and refreshed from scratch once per chunk.
+
+A pile at rest below phi_s therefore stays exactly at rest (P = 0, theta'' = 0 exactly).
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import equinox.internal as eqxi
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from . import model
+from .rk4 import rk4_step
+from .system import PileState, System, constrained_inverse
+
+__all__ = ["init_state", "advance", "refresh", "SLIP_MARGIN", "MAX_ITER_PER_STEP"]
+
+SLIP_MARGIN = 1e-12
+"""A held layer is released by the complementarity check when its force is outside the trap
+bounds by more than this (per unit weight): rounding alone never releases it."""
+
+MAX_ITER_PER_STEP = 64
+"""Average sub-steps (events + 1) allowed per grid step over a chunk before a run is flagged
+as stalled (reported, never silently skipped)."""
+
+_N_SAMPLES = 8
+_N_BISECT = 10
+_N_NEWTON = 2
+
+
+# ---------------------------------------------------------------- right-hand side
+
+def _acc(sys: System, P, theta, omega):
+    """theta'' with the held layers at rest: P W g (P zero on held rows/columns)."""
+    return P @ (sys.W * sys.force(theta, omega))
+
+
+def _reaction(sys: System, acc, held):
+    """Force per unit weight that the chain asks of each held layer: (K theta'')_n / W_n."""
+    return jnp.where(held, model.k_matvec(acc, sys.J) / sys.W, 0.0)
+
+
+# ---------------------------------------------------------------- interpolants
+
+def _quintic(th0, om0, a0, th1, om1, a1, h):
+    """Coefficients c[0..5] (in tau = s/h in [0, 1]) of the quintic Hermite interpolant."""
+    w0, w1 = h * om0, h * om1
+    q0, q1 = h * h * a0, h * h * a1
+    d = th1 - th0
+    c3 = 10 * d - 6 * w0 - 4 * w1 - 1.5 * q0 + 0.5 * q1
+    c4 = -15 * d + 8 * w0 + 7 * w1 + 1.5 * q0 - q1
+    c5 = 6 * d - 3 * w0 - 3 * w1 - 0.5 * q0 + 0.5 * q1
+    return jnp.stack([th0, w0, 0.5 * q0, c3, c4, c5])
+
+
+def _horner(c, tau):
+    p = c[5]
+    for j in range(4, -1, -1):
+        p = p * tau + c[j]
+    return p
+
+
+def _horner_d(c, tau):
+    p = 5 * c[5]
+    for j in range(4, 0, -1):
+        p = p * tau + j * c[j]
+    return p
+
+
+def _cubic_hermite(y0, dy0, y1, dy1, tau):
+    """Cubic Hermite in tau with derivatives dy = h y'."""
+    t2, t3 = tau * tau, tau * tau * tau
+    return ((2 * t3 - 3 * t2 + 1) * y0 + (t3 - 2 * t2 + tau) * dy0
+            + (-2 * t3 + 3 * t2) * y1 + (t3 - t2) * dy1)
+
+
+def _crossing_candidates(c, phi_s, free):
+    """Sample the interpolants at tau = j/m: which free layers leave [-phi_s, phi_s] in the
+    step, and a linear estimate of when. Returns (any, estimated tau per layer, bracket lo)."""
+    m = _N_SAMPLES
+    taus = jnp.arange(0, m + 1, dtype=c.dtype) / m
+    vals = _horner(c[:, None, :], taus[:, None])  # (m + 1, N); row 0 is theta0
+    out = (jnp.abs(vals[1:]) > phi_s) & free[None, :]
+    has = jnp.any(out, axis=0)
+    j = jnp.argmax(out, axis=0)  # first sample outside: tau in (j/m, (j+1)/m]
+    v_in = jnp.take_along_axis(vals, j[None], 0)[0]
+    v_out = jnp.take_along_axis(vals, j[None] + 1, 0)[0]
+    b = jnp.where(v_out > 0, phi_s, -phi_s)
+    frac = jnp.clip((b - v_in) / jnp.where(v_out != v_in, v_out - v_in, 1.0), 0.0, 1.0)
+    est = jnp.where(has, (j + frac) / m, jnp.inf)
+    return jnp.any(has), est, j.astype(c.dtype) / m, b
+
+
+def _first_crossing(c, phi_s, free):
+    """Earliest tau in (0, 1] where a free layer's interpolant leaves [-phi_s, phi_s].
+
+    The earliest candidate (by a linear estimate between samples) is refined by bisection on
+    its own bracket and Newton's method; the last Newton step carries the gradient.
+    Returns (tau, layer, boundary) with tau = inf when no layer leaves."""
+    _, est, lo_all, b_all = _crossing_candidates(c, phi_s, free)
+    n = jnp.argmin(est)
+    has = jnp.isfinite(est[n])
+    cn, b = c[:, n], b_all[n]
+    lo = lo_all[n]
+    hi = lo + 1.0 / _N_SAMPLES
+    cs = lax.stop_gradient(cn)
+    for _ in range(_N_BISECT):  # keep |p(lo)| <= phi_s < |p(hi)|
+        mid = 0.5 * (lo + hi)
+        o = jnp.abs(_horner(cs, mid)) > phi_s
+        hi = jnp.where(o, mid, hi)
+        lo = jnp.where(o, lo, mid)
+    tau = hi
+    bs = lax.stop_gradient(b)
+    for _ in range(_N_NEWTON):
+        d = _horner_d(cs, tau)
+        step = (_horner(cs, tau) - bs) / jnp.where(d != 0, d, 1.0)
+        tau = jnp.clip(tau - step, lo, hi)
+    tau = lax.stop_gradient(tau)
+    # One Newton step with the gradient: d tau = -d p / p' (implicit function theorem).
+    d = _horner_d(cs, tau)
+    tau = tau - (_horner(cn, tau) - b) / jnp.where(d != 0, d, 1.0)
+    return jnp.where(has, tau, jnp.inf), n, b
+
+
+def _slip_time(r0, r1, lower, upper, eligible):
+    """Earliest tau where a held layer's force leaves [lower, upper] (linear in tau)."""
+    def first(v0, v1):
+        t = jnp.where(v0 >= 0, 0.0, v0 / (v0 - v1))
+        return jnp.where(eligible & (v1 > 0), t, jnp.inf)
+    t_up = first(r0 - upper, r1 - upper)
+    t_lo = first(lower - r0, lower - r1)
+    t = jnp.minimum(t_up, t_lo)
+    n = jnp.argmin(t)
+    return t[n], n, t_up[n] <= t_lo[n]
+
+
+# ---------------------------------------------------------------- held-set updates
+
+def _safe(x):
+    # Branches not taken under where/select still run: keep their divisions finite so that
+    # neither values nor gradients pick up NaN.
+    return jnp.where(x > 0, x, 1.0)
+
+
+def _catch_P(P, n):
+    """Add layer n to the held set: P <- P - P e_n e_n^T P / P_nn, row/column n zeroed."""
+    col = P[:, n]
+    P = P - jnp.outer(col, col) / _safe(P[n, n])
+    keep = jnp.arange(P.shape[0]) != n
+    return P * (keep[:, None] & keep[None, :])
+
+
+def _release_P(P, K, n):
+    """Remove layer n from the held set (block inverse with the Schur complement)."""
+    kn = K[:, n]
+    Pb = P @ kn
+    s = K[n, n] - kn @ Pb
+    u = Pb - jax.nn.one_hot(n, P.shape[0], dtype=P.dtype)
+    return P + jnp.outer(u, u) / _safe(s)
+
+
+def _release(sys: System, st: PileState, n, to_plus):
+    """Release held layer n onto the +phi_s side (forward, k += 1) or the -phi_s side."""
+    return eqx.tree_at(
+        lambda s: (s.P, s.held, s.fresh, s.theta, s.k, s.n_slips), st,
+        (_release_P(st.P, sys.K, n), st.held.at[n].set(False), st.fresh.at[n].set(False),
+         st.theta.at[n].set(jnp.where(to_plus, sys.phi_s, -sys.phi_s)),
+         st.k.at[n].add(jnp.where(to_plus, 1.0, 0.0)), st.n_slips + 1))
+
+
+def _violation(sys: System, react, held):
+    v = jnp.maximum(react - sys.upper, sys.lower - react)
+    return jnp.where(held, v, -jnp.inf)
+
+
+def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
+    """Recompute theta'' and the held forces; release held layers whose force is outside the
+    trap bounds (worst first) until none is: the held set's complementarity problem."""
+    def evaluate(s):
+        acc = _acc(sys, s.P, s.theta, s.omega)
+        return eqx.tree_at(lambda x: (x.acc, x.react), s, (acc, _reaction(sys, acc, s.held)))
+
+    def cond(carry):
+        s, i = carry
+        return (jnp.max(_violation(sys, s.react, s.held)) > SLIP_MARGIN) & (i < sys.N)
+
+    def body(carry):
+        s, i = carry
+        v = _violation(sys, s.react, s.held)
+        n = jnp.argmax(v)
+        s = _release(sys, s, n, s.react[n] > sys.upper)
+        return evaluate(s), i + 1
+
+    st, _ = eqxi.while_loop(cond, body, (evaluate(st), jnp.array(0)), max_steps=sys.N,
+                            kind=loop_kind)
+    return st
+
+
+# ---------------------------------------------------------------- one iteration
+
+def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str) -> PileState:
+    t_target = (st.step + 1).astype(st.t.dtype) * dt
+    h = t_target - st.t
+    P = st.P
+    rate = lambda om: model.dissipation_rate(om, sys.rho)
+    # d/dt of the dissipation rate, for the quintic interpolant of the dissipated energy
+    rate_d = lambda om, a: 3.0 * sys.rho * jnp.sum(sys.W * jnp.abs(om) * om * a)
+
+    def f(y):
+        th, om, _ = y
+        return om, _acc(sys, P, th, om), rate(om)
+
+    y0 = (st.theta, st.omega, st.dissipated)
+    th1, om1, D1 = rk4_step(f, y0, (st.omega, st.acc, rate(st.omega)), h)
+    a1 = _acc(sys, P, th1, om1)
+    r1 = _reaction(sys, a1, st.held)
+    c = _quintic(st.theta, st.omega, st.acc, th1, om1, a1, h)
+    eligible = st.held & ~st.fresh
+    maybe_cross, _, _, _ = _crossing_candidates(c, sys.phi_s, ~st.held)
+    maybe_slip = jnp.any(eligible & ((r1 > sys.upper) | (r1 < sys.lower)))
+
+    def no_event(_):
+        return eqx.tree_at(
+            lambda s: (s.t, s.step, s.theta, s.omega, s.dissipated, s.acc, s.react, s.fresh,
+                       s.n_iter),
+            st, (t_target, st.step + 1, th1, om1, D1, a1, r1, jnp.zeros_like(st.fresh),
+                 st.n_iter + 1))
+
+    def event(tau, tau_c, n_c, b_c, tau_s, n_s, s_plus):
+        tt = jnp.clip(tau, 0.0, 1.0)
+        th_e = jnp.where(st.held, st.theta, _horner(c, tt))
+        om_e = jnp.where(st.held, 0.0, _horner_d(c, tt) / h)
+        cD = _quintic(st.dissipated, rate(st.omega), rate_d(st.omega, st.acc), D1, rate(om1),
+                      rate_d(om1, a1), h)
+        s = eqx.tree_at(lambda x: (x.t, x.theta, x.omega, x.dissipated, x.n_iter), st,
+                        (st.t + tt * h, th_e, om_e, _horner(cD, tt), st.n_iter + 1))
+        # --- which event: 0 a fast crossing (re-index), 1 a slow one (catch), 2 a slip
+        n, b = n_c, b_c
+        w = om_e[n]
+        fast = (jnp.abs(w) > v_catch) | (not sys.trap)
+        kind = jnp.where(tau_c <= tau_s, jnp.where(fast, 0, 1), 2)
+
+        def hop(s):
+            return eqx.tree_at(lambda x: (x.theta, x.k, x.n_hops), s,
+                               (s.theta.at[n].set(-b), s.k.at[n].add(jnp.where(b < 0, 1.0, -1.0)),
+                                s.n_hops + 1))
+
+        def catch(s):
+            pnn = _safe(s.P[n, n])
+            om_c = (s.omega - s.P[:, n] * (w / pnn)).at[n].set(0.0)
+            return eqx.tree_at(
+                lambda x: (x.theta, x.omega, x.k, x.held, x.fresh, x.P, x.dissipated, x.n_catches),
+                s, (s.theta.at[n].set(-sys.phi_s), om_c,
+                    s.k.at[n].add(jnp.where(b > 0, -1.0, 0.0)), s.held.at[n].set(True),
+                    s.fresh.at[n].set(True), _catch_P(s.P, n),
+                    s.dissipated + 0.5 * w * w / pnn, s.n_catches + 1))
+
+        def slip(s):
+            return _release(sys, s, n_s, s_plus)
+
+        new = lax.switch(kind, (hop, catch, slip), s)
+        return _settle(sys, new, loop_kind)
+
+    def maybe_event(_):
+        tau_c, n_c, b_c = _first_crossing(c, sys.phi_s, ~st.held)
+        tau_s, n_s, s_plus = _slip_time(st.react, r1, sys.lower, sys.upper, eligible)
+        tau = jnp.minimum(tau_c, tau_s)
+        return lax.cond(tau <= 1.0, lambda _: event(tau, tau_c, n_c, b_c, tau_s, n_s, s_plus),
+                        no_event, None)
+
+    return lax.cond(maybe_cross | maybe_slip, maybe_event, no_event, None)
+
+
+# ---------------------------------------------------------------- public
+
+def refresh(sys: System, st: PileState, loop_kind: str = "lax") -> PileState:
+    """Recompute P from scratch (bounds the drift of the rank-one updates) and settle."""
+    st = eqx.tree_at(lambda s: s.P, st, constrained_inverse(sys.K, st.held))
+    return _settle(sys, st, loop_kind)
+
+
+def init_state(sys: System, theta, omega, held, loop_kind: str = "lax") -> PileState:
+    """State at t = 0 from wrapped angles, velocities and the held mask (held layers must sit
+    at -phi_s with zero velocity); k = 0; settles the held set."""
+    dtype = theta.dtype
+    N = sys.N
+    zero = jnp.zeros((), dtype)
+    izero = jnp.zeros((), jnp.int32)
+    st = PileState(t=zero, step=izero, theta=theta, omega=jnp.where(held, 0.0, omega),
+                   k=jnp.zeros(N, dtype), held=held, dissipated=zero,
+                   P=jnp.zeros((N, N), dtype), acc=jnp.zeros(N, dtype), react=jnp.zeros(N, dtype),
+                   fresh=jnp.zeros(N, bool), n_hops=izero, n_catches=izero, n_slips=izero,
+                   n_iter=izero, stalled=izero)
+    return refresh(sys, st, loop_kind)
+
+
+def advance(sys: System, st: PileState, n_steps: int, dt, v_catch, loop_kind: str = "lax"):
+    """Advance by ``n_steps`` grid steps of ``dt`` (events handled inside). A run needing more
+    than ``MAX_ITER_PER_STEP`` sub-steps per grid step on average is stopped and flagged
+    (``stalled`` counts it); time is never skipped silently."""
+    target = st.step + n_steps
+    cap = st.n_iter + n_steps * MAX_ITER_PER_STEP
+
+    def cond(s):
+        return (s.step < target) & (s.n_iter < cap)
+
+    def body(s):
+        return _iterate(sys, s, dt, v_catch, loop_kind)
+
+    max_steps = n_steps * MAX_ITER_PER_STEP if isinstance(n_steps, int) else None
+    st = eqxi.while_loop(cond, body, st, max_steps=max_steps, kind=loop_kind)
+    return eqx.tree_at(lambda s: s.stalled, st, st.stalled + (st.step < target).astype(jnp.int32))
