@@ -126,16 +126,15 @@ def _crossing_candidates(c, phi_s, free):
 def _first_crossing(c, phi_s, free):
     """Earliest tau in (0, 1] where a free layer's interpolant leaves [-phi_s, phi_s].
 
-    The earliest candidate (by a linear estimate between samples) is refined by bisection on
-    its own bracket and Newton's method; the last Newton step carries the gradient.
+    Every candidate is refined on its own bracket (bisection, then Newton) before the
+    earliest is chosen: a layer sitting on its trap point after re-indexing can bounce back
+    out late in its first sample interval, so coarse estimates cannot order the events.
+    The event time's gradient comes from the implicit function theorem.
     Returns (tau, layer, boundary) with tau = inf when no layer leaves."""
-    _, est, lo_all, b_all = _crossing_candidates(c, phi_s, free)
-    n = jnp.argmin(est)
-    has = jnp.isfinite(est[n])
-    cn, b = c[:, n], b_all[n]
-    lo = lo_all[n]
+    _, est, lo, b = _crossing_candidates(c, phi_s, free)
+    has = jnp.isfinite(est)
     hi = lo + 1.0 / _N_SAMPLES
-    cs = lax.stop_gradient(cn)
+    cs = lax.stop_gradient(c)
     for _ in range(_N_BISECT):  # keep |p(lo)| <= phi_s < |p(hi)|
         mid = 0.5 * (lo + hi)
         o = jnp.abs(_horner(cs, mid)) > phi_s
@@ -147,11 +146,16 @@ def _first_crossing(c, phi_s, free):
         d = _horner_d(cs, tau)
         step = (_horner(cs, tau) - bs) / jnp.where(d != 0, d, 1.0)
         tau = jnp.clip(tau - step, lo, hi)
-    tau = lax.stop_gradient(tau)
-    # One Newton step with the gradient: d tau = -d p / p' (implicit function theorem).
-    d = _horner_d(cs, tau)
-    tau = tau - (_horner(cn, tau) - b) / jnp.where(d != 0, d, 1.0)
-    return jnp.where(has, tau, jnp.inf), n, b
+    tau = jnp.where(has, lax.stop_gradient(tau), jnp.inf)
+    n = jnp.argmin(tau)
+    tau_n = tau[n]
+    # Gradient of the event time by the implicit function theorem, d tau = -d p / p': a
+    # Newton correction whose value is removed, so the located time itself is unchanged.
+    cn = c[:, n]
+    d = _horner_d(cs[:, n], tau_n)
+    corr = -(_horner(cn, tau_n) - b[n]) / jnp.where(d != 0, d, 1.0)
+    corr = jnp.where(jnp.isfinite(tau_n), corr, 0.0)
+    return tau_n + (corr - lax.stop_gradient(corr)), n, b[n]
 
 
 def _slip_time(r0, r1, lower, upper, eligible):

@@ -1,0 +1,439 @@
+"""Command-line interface: ``granjax simulate`` and ``granjax sweep``.
+
+Angles are in degrees, times in (d/g)^1/2, velocities in (g d)^1/2. Defaults are the paper's
+reference case (``granjax.params.REFERENCE``) and ``RunSpec``'s defaults. The CLI runs in
+float64 (it calls ``granjax.simulate.enable_x64()``) unless ``--float32`` is given.
+
+Flags and JSON keys are a contract: scripts rely on their exact names.
+
+* ``--json``: stdout holds exactly one JSON object (``Result.to_json()`` for ``simulate``;
+  ``{"results": [...], "wall_s", "compile_s", common parameters}`` for ``sweep``); NaN and
+  infinities are written as ``null``. Warnings and progress bars go to stderr.
+* Exit codes: 0 success, 1 the simulation failed (``SimulationError``: blow-up, stall),
+  2 bad input (one line on stderr naming the parameter), 130 interrupted.
+
+The heavy imports (JAX, the simulator) happen only when a command runs, so ``--help`` and
+``--version`` are fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import sys
+import warnings
+from pathlib import Path
+from typing import Sequence, get_args
+
+__all__ = ["main", "build_parser", "phi_grid", "version"]
+
+PROG = "granjax"
+
+# Option name -> flag, to point from a validation message ("phi_s = 0 deg ...") to the flag.
+_FLAGS = {
+    "N": "--N", "phi": "--phi", "phi_s": "--phi-s", "rho": "--rho", "J": "--J", "dt": "--dt",
+    "t_transient": "--t-transient", "t_average": "--t-average", "seed": "--seed",
+    "start": "--start", "method": "--method", "model": "--model", "replicas": "--replicas",
+    "omega0": "--omega0", "v_catch": "--v-catch", "batches": "--batches",
+}
+
+
+class CLIError(Exception):
+    """Bad input found by the CLI itself (exit code 2)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with one-line errors: ``granjax: error: <message>`` and exit code 2."""
+
+    def error(self, message):  # noqa: D102
+        message = " ".join(str(message).split())
+        self.exit(2, f"{PROG}: error: {message} (see '{self.prog} --help')\n")
+
+
+# ------------------------------------------------------------------------ version
+
+def version() -> str:
+    """granjax's version: the installed distribution's, else the source tree's pyproject."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("granjax")
+    except metadata.PackageNotFoundError:
+        pass
+    try:
+        import tomllib
+
+        data = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+        if data.get("project", {}).get("name") == "granjax":
+            return str(data["project"]["version"])
+    except (OSError, ValueError, KeyError):
+        pass
+    return "unknown"
+
+
+def _version_line() -> str:
+    from importlib import metadata
+
+    try:
+        jv = metadata.version("jax")
+    except metadata.PackageNotFoundError:  # pragma: no cover
+        jv = "?"
+    return f"{PROG} {version()} (jax {jv}, Python {sys.version.split()[0]})"
+
+
+# ------------------------------------------------------------------------ parser
+
+def _defaults():
+    """Defaults from the library (the paper's reference case and RunSpec), not restated here."""
+    from .params import REFERENCE, RunSpec
+
+    return REFERENCE, RunSpec()
+
+
+def _choices():
+    from .params import Method, Model, Start
+
+    return get_args(Start), get_args(Method), get_args(Model)
+
+
+def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
+    ref, run = _defaults()
+    starts, methods, models = _choices()
+
+    g = p.add_argument_group("pile (angles in degrees; defaults: the paper's reference case)")
+    g.add_argument("--N", type=int, default=ref["N"], metavar="N",
+                   help="number of moving layers, >= 1 (default %(default)s)")
+    if with_phi:
+        g.add_argument("--phi", type=float, default=ref["phi"], metavar="DEG",
+                       help="incline angle in degrees, in (-90, 90) (default %(default)s)")
+    g.add_argument("--rho", type=float, default=ref["rho"],
+                   help="restitution (quadratic friction) coefficient, >= 0 (default %(default)s)")
+    g.add_argument("--phi-s", dest="phi_s", type=float, default=ref["phi_s"], metavar="DEG",
+                   help="static angle in degrees, in (0, 90) (default %(default)s)")
+    g.add_argument("--J", type=float, default=ref["J"], metavar="J",
+                   help="moment of inertia of a grain, units m d^2, >= 0 (default %(default)s)")
+
+    g = p.add_argument_group("run (times in (d/g)^1/2)")
+    g.add_argument("--dt", type=float, default=run.dt,
+                   help="fixed step, > 0 and below the RK4 stability limit (default %(default)s)")
+    g.add_argument("--t-transient", dest="t_transient", type=float, default=run.t_transient,
+                   metavar="T", help="time discarded before averaging (default %(default)s)")
+    g.add_argument("--t-average", dest="t_average", type=float, default=run.t_average,
+                   metavar="T", help="averaging window (default %(default)s)")
+    g.add_argument("--seed", type=int, default=run.seed,
+                   help="seed of the random start; replica r uses fold_in(seed, r) "
+                        "(default %(default)s)")
+    g.add_argument("--start", choices=starts, default=run.start,
+                   help="initial condition (default %(default)s)")
+    g.add_argument("--method", choices=methods, default=run.method,
+                   help="integrator: located crossings and held traps, or plain RK4 "
+                        "(default %(default)s)")
+    g.add_argument("--model", choices=models, default=run.model,
+                   help="Eq. (7) with traps, or the trap-free averaged model (default %(default)s)")
+    g.add_argument("--replicas", type=int, default=run.replicas, metavar="K",
+                   help="independent replicas, >= 1 (default %(default)s)")
+    g.add_argument("--batches", type=int, default=run.batches, metavar="B",
+                   help="batch means over the averaging window (error bars of one replica) "
+                        "(default %(default)s)")
+    g.add_argument("--omega0", type=float, default=run.omega0,
+                   help="scale of the random initial angular velocities, rad per time unit "
+                        "(default %(default)s)")
+    g.add_argument("--v-catch", dest="v_catch", type=float, default=run.v_catch, metavar="V",
+                   help="a layer reaching its trap with |theta'| <= V comes to rest "
+                        "(default %(default)s)")
+
+    g = p.add_argument_group("output")
+    g.add_argument("--json", action="store_true",
+                   help="write exactly one JSON object on stdout (NaN written as null)")
+    g.add_argument("--float32", action="store_true",
+                   help="run in float32 (default: float64, the reference precision)")
+    g.add_argument("--progress", action=argparse.BooleanOptionalAction, default=None,
+                   help="progress bar on stderr (default: when stderr is a terminal and the run "
+                        "is long)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``granjax`` argument parser (subcommands ``simulate`` and ``sweep``)."""
+    parser = _Parser(
+        prog=PROG,
+        description="Simulate the layered granular pile of Andreotti & Douady "
+                    "(Phys. Rev. E 63, 031305, 2001). Angles in degrees, times in (d/g)^1/2, "
+                    "velocities in (g d)^1/2.",
+        epilog="Exit codes: 0 ok, 1 simulation failed (blow-up, stall), 2 bad input.")
+    parser.add_argument("--version", action="version", version=_version_line())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    ps = sub.add_parser("simulate", help="simulate one incline angle",
+                        description="Simulate one parameter set and print the mean velocity "
+                                    "profile and the flow measures (Eq. (8)).")
+    _add_common(ps, with_phi=True)
+    ps.set_defaults(handler=_cmd_simulate)
+
+    pw = sub.add_parser("sweep", help="simulate a range of incline angles as one vmapped batch",
+                        description="Simulate every angle of --phi-range as one vmapped batch.")
+    pw.add_argument("--phi-range", dest="phi_range", type=float, nargs=3, required=True,
+                    metavar=("START", "STOP", "STEP"),
+                    help="angles in degrees: START, START+STEP, ..., up to STOP (included when "
+                         "on the grid)")
+    _add_common(pw, with_phi=False)
+    pw.set_defaults(handler=_cmd_sweep)
+    return parser
+
+
+# ------------------------------------------------------------------------ helpers
+
+def phi_grid(start: float, stop: float, step: float):
+    """Angles start, start + step, ..., up to stop (included when within 1e-9 step of the
+    grid). Raises ``CLIError`` naming --phi-range for a non-finite value, step <= 0 or an
+    empty range."""
+    import numpy as np
+
+    vals = (start, stop, step)
+    if not all(math.isfinite(v) for v in vals):
+        raise CLIError(f"phi-range = {start:g} {stop:g} {step:g} must be finite numbers "
+                       f"(--phi-range START STOP STEP)")
+    if step <= 0:
+        raise CLIError(f"phi-range STEP = {step:g} must be > 0 (--phi-range START STOP STEP)")
+    if stop < start - 1e-9 * step:
+        raise CLIError(f"phi-range {start:g} {stop:g} {step:g} is empty: STOP < START "
+                       f"(--phi-range START STOP STEP)")
+    n = int(math.floor((stop - start) / step + 1e-9)) + 1
+    if n > 100_000:
+        raise CLIError(f"phi-range {start:g} {stop:g} {step:g} has {n} angles; at most 100000")
+    return np.round(start + step * np.arange(n), 10)
+
+
+def _build(args, phi=None):
+    """Params and RunSpec from the parsed options; their validation raises ValueError."""
+    from .params import Params, RunSpec
+
+    params = Params.from_degrees(N=args.N, phi=args.phi if phi is None else phi,
+                                 phi_s=args.phi_s, rho=args.rho, J=args.J)
+    run = RunSpec(dt=args.dt, t_transient=args.t_transient, t_average=args.t_average,
+                  start=args.start, seed=args.seed, replicas=args.replicas, method=args.method,
+                  model=args.model, omega0=args.omega0, v_catch=args.v_catch,
+                  batches=args.batches)
+    return params, run
+
+
+def _with_flag(msg: str, command: str | None = None) -> str:
+    """Append the flag of the parameter a validation message starts with."""
+    msg = " ".join(str(msg).split())
+    name = msg.split(" ", 1)[0]
+    flag = "--phi-range" if (command == "sweep" and name == "phi") else _FLAGS.get(name)
+    return f"{msg} ({flag})" if flag else msg
+
+
+def _clean(x):
+    """JSON-safe copy: non-finite floats become None (a guard; to_json already does this)."""
+    if isinstance(x, dict):
+        return {str(k): _clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_clean(v) for v in x]
+    if isinstance(x, bool) or x is None or isinstance(x, (int, str)):
+        return x
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    try:  # numpy scalars
+        import numpy as np
+
+        if isinstance(x, np.generic):
+            return _clean(x.item())
+        if isinstance(x, np.ndarray):
+            return _clean(x.tolist())
+    except ImportError:  # pragma: no cover
+        pass
+    return x
+
+
+def _dump(obj, out) -> None:
+    out.write(json.dumps(_clean(obj), allow_nan=False) + "\n")
+    out.flush()
+
+
+def _f(x, width=11, prec=5) -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return f"{'n/a':>{width}}"
+    return f"{x:>{width}.{prec}g}"
+
+
+def _pm(x, err) -> str:
+    return f"{_f(x)} +- {_f(err, 9, 3).strip() if err is not None else 'n/a'}"
+
+
+def _header(j: dict, sweep: bool) -> list[str]:
+    phi = "" if sweep else f"phi = {j['phi']:g} deg, "
+    return [
+        f"pile: N = {j['N']}, {phi}phi_s = {j['phi_s']:g} deg, rho = {j['rho']:g}, J = {j['J']:g}",
+        f"run:  start {j['start']}, seed {j['seed']}, method {j['method']}, model {j['model']}, "
+        f"dt = {j['dt']:g}, t_transient = {j['t_transient']:g}, t_average = {j['t_average']:g}, "
+        f"replicas {j['replicas']}, batches {j['batches']}, v_catch = {j['v_catch']:g}, "
+        f"omega0 = {j['omega0']:g}",
+    ]
+
+
+def _shown_layers(N: int, max_rows: int = 24, top: int = 5) -> list[int]:
+    """Layers (1-based) of the printed profile: all for small N, else every k-th plus the top."""
+    if N <= max_rows + top:
+        return list(range(1, N + 1))
+    k = math.ceil(N / max_rows)
+    return sorted(set(range(1, N + 1, k)) | set(range(N - top + 1, N + 1)))
+
+
+def _table_simulate(j: dict, out) -> None:
+    lines = _header(j, sweep=False)
+    lines.append(f"errors: {j['error_source']}")
+    lines.append("")
+    lines.append(f"{'measure':<9}{'value':>11}    {'error':<9}")
+    for k in ("Q", "E", "H_b", "Gamma_b", "H_s", "Gamma_s"):
+        lines.append(f"{k:<9}{_pm(j[k], j.get(k + '_err'))}")
+    lines.append("")
+    lines.append(f"energy:  start {_f(j['energy_start'], 0)}, end {_f(j['energy_end'], 0)}, "
+                 f"dissipated {_f(j['dissipated'], 0)}, largest rise over a check "
+                 f"{_f(j['max_energy_rise'], 0)}")
+    lines.append(f"steps:   {j['steps']} grid steps, {j['sub_steps']} sub-steps, "
+                 f"{j['crossings']} crossings, {j['catches']} catches, {j['slips']} slips")
+    lines.append(f"time:    {j['wall_s']:.3g} s integrating, {j['compile_s']:.3g} s compiling")
+    lines.append("")
+    N = j["N"]
+    rows = _shown_layers(N)
+    note = "" if len(rows) == N else (
+        f"; {len(rows)} of {N} layers shown: a stride of {rows[1] - rows[0]}, then the top ones")
+    lines.append(f"profile v_n (layer 1 on the fixed bottom, layer {N} the free surface{note})")
+    lines.append(f"{'layer':>5}{'v_n':>12}{'error':>12}{'hops':>8}")
+    v, e, h = j["v_mean"], j["v_mean_err"], j["hops"]
+    for n in rows:
+        lines.append(f"{n:>5} {_f(v[n - 1])} {_f(e[n - 1])}{h[n - 1]:>8}")
+    out.write("\n".join(lines) + "\n")
+
+
+def _table_sweep(obj: dict, out) -> None:
+    res = obj["results"]
+    lines = _header(res[0], sweep=True)
+    lines.append(f"errors: {res[0]['error_source']}")
+    lines.append(f"time:   {obj['wall_s']:.3g} s integrating, {obj['compile_s']:.3g} s compiling "
+                 f"({len(res)} angles in one batch)")
+    lines.append("")
+    lines.append(f"{'phi':>8} {'H_b':>11} {'+- err':>9} {'Gamma_b':>11} {'H_s':>11} "
+                 f"{'Gamma_s':>11} {'v_top':>11}")
+    for r in res:
+        v_top = r["v_mean"][-1] if r["v_mean"] else None
+        lines.append(f"{r['phi']:>8.4g} {_f(r['H_b'])} {_f(r['H_b_err'], 9, 3)} {_f(r['Gamma_b'])} "
+                     f"{_f(r['H_s'])} {_f(r['Gamma_s'])} {_f(v_top)}")
+    out.write("\n".join(lines) + "\n")
+
+
+@contextlib.contextmanager
+def _precision(float32: bool):
+    """float64 (``enable_x64()``) unless float32 is asked for; the previous setting is put back
+    afterwards (for in-process callers)."""
+    import jax
+
+    from .simulate import enable_x64
+
+    prev = bool(jax.config.read("jax_enable_x64"))
+    if float32:
+        jax.config.update("jax_enable_x64", False)
+    else:
+        enable_x64()
+    try:
+        with warnings.catch_warnings():
+            if float32:  # asked for explicitly: the library's reminder is noise here
+                warnings.filterwarnings("ignore", message=r"granjax is running in float32")
+            yield
+    finally:
+        jax.config.update("jax_enable_x64", prev)
+
+
+@contextlib.contextmanager
+def _one_line_warnings(err):
+    """Warnings as one line each on stderr: ``granjax: warning: <message>``."""
+    old = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        msg = " ".join(str(message).split())
+        err.write(f"{PROG}: warning: {msg}\n")
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = old
+
+
+# ------------------------------------------------------------------------ commands
+
+def _cmd_simulate(args, out) -> None:
+    from . import simulate as S
+
+    params, run = _build(args)
+    with _precision(args.float32):
+        res = S.simulate(params, run, progress=args.progress)
+    j = res.to_json()
+    if args.json:
+        _dump(j, out)
+    else:
+        _table_simulate(_clean(j), out)
+
+
+def _cmd_sweep(args, out) -> None:
+    from . import simulate as S
+
+    phis = phi_grid(*args.phi_range)
+    params, run = _build(args, phi=float(phis[0]))
+    with _precision(args.float32):
+        results, wall, comp = S.sweep(params, phis, run, progress=args.progress)
+    res = [r.to_json() for r in results]
+    common = {k: v for k, v in res[0].items()
+              if k in ("N", "phi_s", "rho", "J") or k in results[0].run}
+    obj = {"results": res, "phis": [r["phi"] for r in res], "wall_s": wall, "compile_s": comp,
+           **common}
+    if args.json:
+        _dump(obj, out)
+    else:
+        _table_sweep(_clean(obj), out)
+
+
+# ------------------------------------------------------------------------ entry point
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the CLI with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # --help, --version, argparse errors (already printed)
+        return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
+
+    out, err = sys.stdout, sys.stderr
+    from .simulate import SimulationError
+
+    try:
+        with _one_line_warnings(err):
+            args.handler(args, out)
+    except CLIError as e:
+        err.write(f"{PROG}: error: {' '.join(str(e).split())}\n")
+        return 2
+    except ValueError as e:  # validation of Params / RunSpec / sweep, stability limit
+        err.write(f"{PROG}: error: {_with_flag(e, args.command)}\n")
+        return 2
+    except SimulationError as e:
+        bar = args.progress or (args.progress is None and err.isatty())
+        nl = "\n" if bar else ""  # the progress bar is left open on a failure
+        err.write(f"{nl}{PROG}: simulation failed: {' '.join(str(e).split())}\n")
+        return 1
+    except KeyboardInterrupt:
+        err.write(f"\n{PROG}: interrupted\n")
+        return 130
+    except BrokenPipeError:  # e.g. `granjax ... | head`: quiet, like other Unix tools
+        with contextlib.suppress(Exception):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        return 1
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
