@@ -35,16 +35,20 @@ def validate_finite(name: str, value, lo=None, hi=None, *, lo_open=False, hi_ope
     lo_s = "-inf" if lo is None else f"{lo:g}"
     hi_s = "inf" if hi is None else f"{hi:g}"
     rng = f"{'(' if lo_open or lo is None else '['}{lo_s}, {hi_s}{')' if hi_open or hi is None else ']'}"
-    shown = arr.tolist() if arr.ndim else float(arr)
+    def shown(mask):  # only the offending values
+        vals = arr[mask] if arr.ndim else arr
+        vals = np.atleast_1d(vals)
+        txt = ", ".join(f"{v:g}" for v in vals.tolist())
+        return txt if (arr.ndim == 0 or vals.size == 1) else f"[{txt}]"
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{name} = {shown}{unit} is not finite; allowed range {rng}{unit}")
+        raise ValueError(f"{name} = {shown(~np.isfinite(arr))}{unit} is not finite; allowed range {rng}{unit}")
     bad = np.zeros(arr.shape, bool)
     if lo is not None:
         bad |= (arr <= lo) if lo_open else (arr < lo)
     if hi is not None:
         bad |= (arr >= hi) if hi_open else (arr > hi)
     if np.any(bad):
-        raise ValueError(f"{name} = {shown}{unit} is outside the allowed range {rng}{unit}")
+        raise ValueError(f"{name} = {shown(bad)}{unit} is outside the allowed range {rng}{unit}")
 
 
 class Params(eqx.Module):
@@ -196,8 +200,9 @@ class RunSpec(eqx.Module):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
                 raise ValueError(f"{name} = {v!r} must be an integer >= 1")
-        if not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool):
-            raise ValueError(f"seed = {self.seed!r} must be an integer")
+        if (not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool)
+                or not 0 <= self.seed < 2**32):
+            raise ValueError(f"seed = {self.seed!r} must be an integer in [0, 2^32)")
 
     def n_steps(self, duration: float) -> int:
         """Number of dt steps in ``duration`` (rounded to the nearest whole step)."""

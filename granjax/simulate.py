@@ -101,6 +101,8 @@ def _advance(sys: System, c: _Carry, n_steps, run: RunSpec, loop_kind: str) -> _
     mode differentiable with loop_kind='checkpointed')."""
     full, rem = n_steps // run.chunk, n_steps % run.chunk
     c = jax.lax.fori_loop(0, full, lambda i, cc: _advance_chunk(sys, cc, run.chunk, run, loop_kind), c)
+    if isinstance(rem, int) and rem == 0:
+        return c
     return _advance_chunk(sys, c, rem, run, loop_kind)
 
 
@@ -232,8 +234,25 @@ def _broadcast_params(params: Params, size: int) -> Params:
     return Params(N=params.N, phi=f(params.phi), phi_s=f(params.phi_s), rho=f(params.rho), J=f(params.J))
 
 
+def _split_run(run: RunSpec):
+    """(what fixes the compiled code, what is a traced value): changing the seed, a duration,
+    dt, v_catch or omega0 does not recompile."""
+    static = (run.start, run.method, run.model, run.chunk)
+    dyn = tuple(jnp.asarray(x, _dtype()) for x in (run.dt, run.v_catch, run.omega0))
+    return static, dyn
+
+
+def _traced_run(static, dyn) -> RunSpec:
+    start, method, model_, chunk = static
+    dt, v_catch, omega0 = dyn
+    return RunSpec(dt=dt, v_catch=v_catch, omega0=omega0, start=start, method=method,
+                   model=model_, chunk=chunk)
+
+
 @eqx.filter_jit
-def _start_batch(params: Params, keys, run: RunSpec):
+def _start_batch(params: Params, keys, static, dyn):
+    run = _traced_run(static, dyn)
+
     def one(p, key):
         sys = make_system(p, trap=run.model == "trap", dtype=_dtype())
         return _start(sys, key, run, "lax")
@@ -241,7 +260,9 @@ def _start_batch(params: Params, keys, run: RunSpec):
 
 
 @eqx.filter_jit
-def _advance_batch(params: Params, carry: _Carry, n_steps, run: RunSpec):
+def _advance_batch(params: Params, carry: _Carry, n_steps, static, dyn):
+    run = _traced_run(static, dyn)
+
     def one(p, c):
         sys = make_system(p, trap=run.model == "trap", dtype=_dtype())
         return _advance(sys, c, n_steps, run, "lax")
@@ -276,38 +297,41 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     lengths = batch_lengths(run)
     total = n_tr + sum(lengths)
     show = progress if progress is not None else (_sys.stderr.isatty() and total * A * R > 2e5)
-    bar = _Progress(total, label, show)
+    static, dyn = _split_run(run)
 
     # Compile once (n_steps is a traced argument): time it on a zero-length advance.
     t0 = time.perf_counter()
-    carry = _start_batch(flat, keys, run)
-    carry = _advance_batch(flat, carry, jnp.asarray(0), run)
+    carry = _start_batch(flat, keys, static, dyn)
+    carry = _advance_batch(flat, carry, jnp.asarray(0), static, dyn)
     marks = _marks_batch(flat, carry)
     jax.block_until_ready(marks)
     compile_s = time.perf_counter() - t0
     e0 = carry.e_prev
 
+    bar = _Progress(total, label, show)
     t0 = time.perf_counter()
     piece = max(run.chunk * 10, 1)
 
     def go(c, n):
         while n > 0:
             m = min(piece, n)
-            c = _advance_batch(flat, c, jnp.asarray(m), run)
+            c = _advance_batch(flat, c, jnp.asarray(m), static, dyn)
             jax.block_until_ready(c.e_prev)
             bar.update(m)
             _raise_if_bad(c, A, R, params, run, partial=True)
             n -= m
         return c
 
-    carry = go(carry, n_tr)
-    marks, k0 = [_marks_batch(flat, carry)], carry.st.k
-    for nb in lengths:
-        carry = go(carry, nb)
-        marks.append(_marks_batch(flat, carry))
-    jax.block_until_ready(marks)
+    try:
+        carry = go(carry, n_tr)
+        marks, k0 = [_marks_batch(flat, carry)], carry.st.k
+        for nb in lengths:
+            carry = go(carry, nb)
+            marks.append(_marks_batch(flat, carry))
+        jax.block_until_ready(marks)
+    finally:
+        bar.close()
     wall_s = time.perf_counter() - t0
-    bar.close()
     raw = _outputs(None, carry, e0, jnp.stack(marks, axis=1), k0)
     raw = {k: np.asarray(v).reshape((A, R) + np.shape(v)[1:]) for k, v in raw.items()}
     _raise_if_bad(carry, A, R, params, run, partial=False)

@@ -151,17 +151,19 @@ def _first_crossing(c, phi_s, free):
     tau_n = tau[n]
     # Gradient of the event time by the implicit function theorem, d tau = -d p / p': a
     # Newton correction whose value is removed, so the located time itself is unchanged.
-    cn = c[:, n]
-    d = _horner_d(cs[:, n], tau_n)
-    corr = -(_horner(cn, tau_n) - b[n]) / jnp.where(d != 0, d, 1.0)
-    corr = jnp.where(jnp.isfinite(tau_n), corr, 0.0)
+    found = jnp.isfinite(tau_n)
+    t_safe = jnp.where(found, tau_n, 0.0)  # no inf inside the (discarded) branch: NaN-free grads
+    d = _horner_d(cs[:, n], t_safe)
+    corr = -(_horner(c[:, n], t_safe) - b[n]) / jnp.where(d != 0, d, 1.0)
+    corr = jnp.where(found, corr, 0.0)
     return tau_n + (corr - lax.stop_gradient(corr)), n, b[n]
 
 
 def _slip_time(r0, r1, lower, upper, eligible):
     """Earliest tau where a held layer's force leaves [lower, upper] (linear in tau)."""
     def first(v0, v1):
-        t = jnp.where(v0 >= 0, 0.0, v0 / (v0 - v1))
+        crosses = (v0 < 0) & (v1 > 0)
+        t = jnp.where(crosses, v0 / jnp.where(crosses, v0 - v1, -1.0), 0.0)
         return jnp.where(eligible & (v1 > 0), t, jnp.inf)
     t_up = first(r0 - upper, r1 - upper)
     t_lo = first(lower - r0, lower - r1)
@@ -334,6 +336,8 @@ def advance(sys: System, st: PileState, n_steps: int, dt, v_catch, loop_kind: st
     """Advance by ``n_steps`` grid steps of ``dt`` (events handled inside). A run needing more
     than ``MAX_ITER_PER_STEP`` sub-steps per grid step on average is stopped and flagged
     (``stalled`` counts it); time is never skipped silently."""
+    if isinstance(n_steps, int) and n_steps == 0:
+        return st
     target = st.step + n_steps
     cap = st.n_iter + n_steps * MAX_ITER_PER_STEP
 

@@ -1,0 +1,60 @@
+"""vmap equals one-at-a-time; jax.grad and jax.jacfwd run through a simulation (event times
+differentiated by the implicit function theorem) and agree with finite differences over a
+short horizon (before chaos amplifies everything)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from granjax.params import Params, RunSpec
+from granjax.simulate import run_pile, simulate, sweep
+
+SHORT = RunSpec(dt=0.01, t_transient=0.0, t_average=5.0, batches=1, chunk=50)
+
+
+@pytest.mark.parametrize("method", ["stickslip", "naive"])
+def test_vmapped_sweep_equals_one_at_a_time(method):
+    run = eqx_replace(SHORT, method=method)
+    phis = [18.0, 24.0, 30.0]
+    batch, _, _ = sweep(Params.from_degrees(N=6), phis, run)
+    for phi, rb in zip(phis, batch):
+        r1 = simulate(Params.from_degrees(N=6, phi=phi), run)
+        np.testing.assert_allclose(rb.raw["theta"], r1.raw["theta"], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rb.raw["omega"], r1.raw["omega"], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rb["v_mean"], r1["v_mean"], rtol=1e-12, atol=1e-12)
+        assert rb.raw["k1"].tolist() == r1.raw["k1"].tolist()
+
+
+def eqx_replace(run, **kw):
+    fields = {f: getattr(run, f) for f in run.__dataclass_fields__}
+    fields.update(kw)
+    return RunSpec(**fields)
+
+
+def _displacement_sum(phi, rho, kind):
+    p = Params(N=3, phi=phi, phi_s=jnp.radians(40.0), rho=rho, J=0.5)
+    run = RunSpec(dt=0.01, t_transient=0.0, t_average=3.0, batches=1, chunk=50)
+    out = run_pile(p, jax.random.PRNGKey(3), run, loop_kind=kind)
+    return jnp.sum(out["marks"][-1] - out["marks"][0])
+
+
+def test_grad_through_a_simulation_matches_forward_mode_and_finite_differences():
+    phi0, rho0 = jnp.radians(24.0), jnp.asarray(1.0)
+    f_rev = jax.jit(jax.grad(lambda a, b: _displacement_sum(a, b, "checkpointed"), argnums=(0, 1)))
+    g_rev = f_rev(phi0, rho0)
+    f_fwd = jax.jit(jax.jacfwd(lambda a, b: _displacement_sum(a, b, "lax"), argnums=(0, 1)))
+    g_fwd = f_fwd(phi0, rho0)
+    f = jax.jit(lambda a, b: _displacement_sum(a, b, "lax"))
+    eps = 1e-6
+    fd = ((f(phi0 + eps, rho0) - f(phi0 - eps, rho0)) / (2 * eps),
+          (f(phi0, rho0 + eps) - f(phi0, rho0 - eps)) / (2 * eps))
+    for gr, gf, gd in zip(g_rev, g_fwd, fd):
+        assert np.isfinite(float(gr))
+        assert float(gr) == pytest.approx(float(gf), rel=1e-10)
+        assert float(gr) == pytest.approx(float(gd), rel=1e-6)
+    # the run crossed traps, so the event-time terms were exercised
+    p = Params(N=3, phi=phi0, phi_s=jnp.radians(40.0), rho=rho0, J=0.5)
+    out = run_pile(p, jax.random.PRNGKey(3), RunSpec(dt=0.01, t_transient=0.0, t_average=3.0,
+                                                     batches=1, chunk=50))
+    assert int(out["n_hops"]) > 0
