@@ -8,14 +8,14 @@ Quick start::
     import granjax
     granjax.enable_x64()
     p = granjax.Params.from_degrees(N=20, phi=24.0)          # angles in degrees at the edge
-    res = granjax.simulate(p, granjax.RunSpec(t_transient=100, t_average=200))
+    res = granjax.drivers(p, granjax.RunSpec(t_transient=100, t_average=200))
     print(res["H_b"], res["H_b_err"], res["v_mean"])
 """
 
 __version__ = "0.1.0"
 
 from .params import Params, RunSpec, REFERENCE, dt_stability_limit  # noqa: E402
-from .simulate import SimulationError, Result, simulate, sweep, run_pile, enable_x64  # noqa: E402
+from .drivers import SimulationError, Result, simulate, sweep, run_pile, enable_x64  # noqa: E402
 from . import exact, model  # noqa: E402
 
 __all__ = ["Params", "RunSpec", "REFERENCE", "dt_stability_limit", "SimulationError", "Result",

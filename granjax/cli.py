@@ -2,7 +2,7 @@
 
 Angles are in degrees, times in (d/g)^1/2, velocities in (g d)^1/2. Defaults are the paper's
 reference case (``granjax.params.REFERENCE``) and ``RunSpec``'s defaults. The CLI runs in
-float64 (it calls ``granjax.simulate.enable_x64()``) unless ``--float32`` is given.
+float64 (it calls ``granjax.drivers.enable_x64()``) unless ``--float32`` is given.
 
 Flags and JSON keys are a contract: scripts rely on their exact names.
 
@@ -332,7 +332,7 @@ def _precision(float32: bool):
     afterwards (for in-process callers)."""
     import jax
 
-    from .simulate import enable_x64
+    from .drivers import enable_x64
 
     prev = bool(jax.config.read("jax_enable_x64"))
     if float32:
@@ -367,7 +367,7 @@ def _one_line_warnings(err):
 # ------------------------------------------------------------------------ commands
 
 def _cmd_simulate(args, out) -> None:
-    from . import simulate as S
+    from . import drivers as S
 
     params, run = _build(args)
     with _precision(args.float32):
@@ -380,7 +380,7 @@ def _cmd_simulate(args, out) -> None:
 
 
 def _cmd_sweep(args, out) -> None:
-    from . import simulate as S
+    from . import drivers as S
 
     phis = phi_grid(*args.phi_range)
     params, run = _build(args, phi=float(phis[0]))
@@ -408,7 +408,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
 
     out, err = sys.stdout, sys.stderr
-    from .simulate import SimulationError
+    from .drivers import SimulationError
 
     try:
         with _one_line_warnings(err):

@@ -5,7 +5,7 @@ import pytest
 
 from granjax import exact, model
 from granjax.params import Params, RunSpec
-from granjax.simulate import simulate
+from granjax.drivers import simulate
 
 
 @pytest.mark.parametrize("N, phi_deg", [(1, 24.0), (10, 20.0), (50, 24.0)])

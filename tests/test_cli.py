@@ -21,7 +21,7 @@ import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
 from granjax import cli  # noqa: E402
-from granjax import simulate as S  # noqa: E402
+from granjax import drivers as S  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--N", "3", "--t-transient", "1", "--t-average", "2", "--dt", "0.01"]

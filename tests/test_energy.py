@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from granjax.params import Params, RunSpec
-from granjax.simulate import simulate
+from granjax.drivers import simulate
 
 
 @pytest.mark.parametrize("N, phi, dt, t_avg", [(10, 30.0, 0.01, 200.0), (50, 24.0, 0.005, 40.0),

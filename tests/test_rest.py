@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from granjax.params import Params, RunSpec
-from granjax.simulate import sweep
+from granjax.drivers import sweep
 
 
 @pytest.mark.parametrize("N", [1, 10, 50])
