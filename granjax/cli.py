@@ -38,6 +38,7 @@ _FLAGS = {
     "t_transient": "--t-transient", "t_average": "--t-average", "seed": "--seed",
     "start": "--start", "method": "--method", "model": "--model", "replicas": "--replicas",
     "omega0": "--omega0", "v_catch": "--v-catch", "batches": "--batches",
+    "theta_catch": "--theta-catch",
 }
 
 
@@ -144,6 +145,10 @@ def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
     g.add_argument("--v-catch", dest="v_catch", type=float, default=run.v_catch, metavar="V",
                    help="a layer reaching its trap with |theta'| <= V comes to rest "
                         "(default %(default)s)")
+    g.add_argument("--theta-catch", dest="theta_catch", type=float,
+                   default=run.theta_catch, metavar="A",
+                   help="a layer reaching its trap that the force beyond turns back within "
+                        "an excursion <= F rad comes to rest (default %(default)s)")
 
     g = p.add_argument_group("output")
     g.add_argument("--json", action="store_true",
@@ -215,7 +220,7 @@ def _build(args, phi=None):
     run = RunSpec(dt=args.dt, t_transient=args.t_transient, t_average=args.t_average,
                   start=args.start, seed=args.seed, replicas=args.replicas, method=args.method,
                   model=args.model, omega0=args.omega0, v_catch=args.v_catch,
-                  batches=args.batches)
+                  theta_catch=args.theta_catch, batches=args.batches)
     return params, run
 
 

@@ -86,7 +86,8 @@ def _advance_chunk(sys: System, c: _Carry, n, run: RunSpec, loop_kind: str) -> _
     if run.method == "naive":
         st = naive.advance(sys, c.st, n, run.dt)
     else:
-        st = stickslip.advance(sys, c.st, n, run.dt, run.v_catch, loop_kind)
+        st = stickslip.advance(sys, c.st, n, run.dt, run.v_catch, loop_kind,
+                               theta_catch=run.theta_catch)
         st = stickslip.refresh(sys, st, loop_kind)
     e = sys.energy(st.theta, st.omega, st.k)
     finite = jnp.all(jnp.isfinite(st.theta)) & jnp.all(jnp.isfinite(st.omega)) & jnp.isfinite(e)
@@ -238,14 +239,16 @@ def _split_run(run: RunSpec):
     """(what fixes the compiled code, what is a traced value): changing the seed, a duration,
     dt, v_catch or omega0 does not recompile."""
     static = (run.start, run.method, run.model, run.chunk)
-    dyn = tuple(jnp.asarray(x, _dtype()) for x in (run.dt, run.v_catch, run.omega0))
+    dyn = tuple(jnp.asarray(x, _dtype()) for x in (run.dt, run.v_catch, run.omega0,
+                                                    run.theta_catch))
     return static, dyn
 
 
 def _traced_run(static, dyn) -> RunSpec:
     start, method, model_, chunk = static
-    dt, v_catch, omega0 = dyn
-    return RunSpec(dt=dt, v_catch=v_catch, omega0=omega0, start=start, method=method,
+    dt, v_catch, omega0, theta_catch = dyn
+    return RunSpec(dt=dt, v_catch=v_catch, omega0=omega0, theta_catch=theta_catch,
+                   start=start, method=method,
                    model=model_, chunk=chunk)
 
 
@@ -352,7 +355,7 @@ def _raise_if_bad(carry: _Carry, A, R, params, run: RunSpec, partial: bool):
                 f"non-finite or |theta'| dt exceeded phi_s (dt = {run.dt:g}). Use a smaller --dt.")
         raise SimulationError(
             f"the run at phi = {phi_a:g} deg (replica {r}) stalled near t = {t:g}: more than "
-            f"{stickslip.MAX_ITER_PER_STEP} events per step. Use a smaller --dt or a larger v_catch.")
+            f"{stickslip.MAX_ITER_PER_STEP} events per step. Use a smaller --dt, or a larger --v-catch / --theta-catch.")
 
 
 def _param_echo(params: Params, a: int | None = None) -> dict:
@@ -366,6 +369,7 @@ def _run_echo(run: RunSpec) -> dict:
     return dict(dt=run.dt, t_transient=run.n_steps(run.t_transient) * run.dt,
                 t_average=run.n_steps(run.t_average) * run.dt, start=run.start, seed=run.seed,
                 replicas=run.replicas, method=run.method, model=run.model, v_catch=run.v_catch,
+                theta_catch=run.theta_catch,
                 omega0=run.omega0, batches=len(batch_lengths(run)))
 
 

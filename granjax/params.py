@@ -164,9 +164,12 @@ class RunSpec(eqx.Module):
         model: ``"trap"`` (Eq. (7)) or ``"averaged"`` (sin(theta - phi) replaced by its mean over
             a cell: no traps; the paper's conclusion).
         omega0: scale of the random initial angular velocities, rad per time unit.
-        v_catch: a layer reaching its trap with |theta'| <= v_catch is caught (comes to rest)
-            instead of oscillating with vanishing amplitude; rad per time unit. The energy it
-            removes is counted as dissipated.
+        v_catch, theta_catch: a layer reaching its trap point re-indexes, unless it is
+            oscillating about the trap with vanishing amplitude: |theta'| <= v_catch (rad per
+            time unit), or the force beyond the kink turns it back within an excursion
+            theta'^2 / (2 |theta''|) <= theta_catch (rad). Then it is caught: comes to rest (the
+            velocities are projected onto theta'_n = 0 in the kinetic-energy metric; the energy
+            removed counts as dissipated). The chain can still push it out (a slip).
         batches: number of batch means over the averaging window (error bars of one run).
         chunk: grid steps per chunk (energy check, P refresh, blow-up check).
     """
@@ -181,6 +184,7 @@ class RunSpec(eqx.Module):
     model: str = "trap"
     omega0: float = 1.0
     v_catch: float = 1e-3
+    theta_catch: float = 1e-3
     batches: int = 10
     chunk: int = 100
 
@@ -190,6 +194,7 @@ class RunSpec(eqx.Module):
         validate_finite("t_average", self.t_average, 0.0, None)
         validate_finite("omega0", self.omega0, 0.0, None)
         validate_finite("v_catch", self.v_catch, 0.0, None)
+        validate_finite("theta_catch", self.theta_catch, 0.0, 1.0)
         if self.start not in ("random", "rest"):
             raise ValueError(f"start = {self.start!r} must be one of 'random', 'rest'")
         if self.method not in ("stickslip", "naive"):

@@ -17,9 +17,12 @@ time t towards the next grid time (step + 1) dt and stops at the first event ins
    must stay inside the trap's bounds [-sin(phi_s + phi), sin(phi_s - phi)]; the time it
    leaves them is located by linear interpolation between the ends of the step.
 4. At the earliest event the state is read off the interpolant and the event applied:
-   * a crossing with |theta'| > v_catch (or any crossing in the no-trap model) re-indexes the
-     layer (theta -> -theta, k += +-1); the force jumps, the velocity does not;
-   * a crossing with |theta'| <= v_catch *catches* the layer: the velocities are projected
+   * a crossing re-indexes the layer (theta -> -theta, k += +-1); the force jumps, the
+     velocity does not;
+   * a crossing of a layer oscillating about its trap with vanishing amplitude (|theta'| <=
+     v_catch, or the force beyond the kink turns it back within an excursion
+     theta'^2 / (2 |theta''|) <= theta_catch; never in the no-trap model) *catches* the layer:
+     the velocities are projected
      onto theta'_n = 0 in the kinetic-energy metric (an inelastic event; the energy
      1/2 theta'_n^2 / P_nn it removes is added to the dissipated total) and n joins the held
      set. This is how a grain oscillating in its trap with vanishing amplitude comes to rest
@@ -51,13 +54,16 @@ SLIP_MARGIN = 1e-12
 """A held layer is released by the complementarity check when its force is outside the trap
 bounds by more than this (per unit weight): rounding alone never releases it."""
 
+THETA_CATCH = 1e-3
+"""Default excursion (rad) below which an oscillation about a trap counts as vanished."""
+
 MAX_ITER_PER_STEP = 64
 """Average sub-steps (events + 1) allowed per grid step over a chunk before a run is flagged
 as stalled (reported, never silently skipped)."""
 
 _N_SAMPLES = 8
-_N_BISECT = 10
-_N_NEWTON = 2
+_N_BISECT = 6
+_N_NEWTON = 3
 
 
 # ---------------------------------------------------------------- right-hand side
@@ -69,7 +75,9 @@ def _acc(sys: System, P, theta, omega):
 
 def _reaction(sys: System, acc, held):
     """Force per unit weight that the chain asks of each held layer: (K theta'')_n / W_n."""
-    return jnp.where(held, model.k_matvec(acc, sys.J) / sys.W, 0.0)
+    # dense K @ acc: on CPU one small matvec is much cheaper than the four cumulative sums of
+    # the O(N) product (XLA lowers cumsum to a slow reduce-window)
+    return jnp.where(held, (sys.K @ acc) / sys.W, 0.0)
 
 
 # ---------------------------------------------------------------- interpolants
@@ -236,7 +244,8 @@ def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
 
 # ---------------------------------------------------------------- one iteration
 
-def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str) -> PileState:
+def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
+             theta_catch) -> PileState:
     t_target = (st.step + 1).astype(st.t.dtype) * dt
     h = t_target - st.t
     P = st.P
@@ -272,11 +281,9 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str) -> PileSta
                       rate_d(om1, a1), h)
         s = eqx.tree_at(lambda x: (x.t, x.theta, x.omega, x.dissipated, x.n_iter), st,
                         (st.t + tt * h, th_e, om_e, _horner(cD, tt), st.n_iter + 1))
-        # --- which event: 0 a fast crossing (re-index), 1 a slow one (catch), 2 a slip
+        # --- a free layer reaches its trap point b = +-phi_s, or a held layer slips
         n, b = n_c, b_c
         w = om_e[n]
-        fast = (jnp.abs(w) > v_catch) | (not sys.trap)
-        kind = jnp.where(tau_c <= tau_s, jnp.where(fast, 0, 1), 2)
 
         def hop(s):
             return eqx.tree_at(lambda x: (x.theta, x.k, x.n_hops), s,
@@ -293,20 +300,31 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str) -> PileSta
                     s.fresh.at[n].set(True), _catch_P(s.P, n),
                     s.dissipated + 0.5 * w * w / pnn, s.n_catches + 1))
 
+        def crossing(s):
+            # Re-index, then look at where the layer goes: if the force beyond the kink turns
+            # it back within an excursion w^2 / (2 |theta''|) <= theta_catch (or it is slower
+            # than v_catch), it is oscillating about its trap with vanishing amplitude: catch it.
+            s_hop = _settle(sys, hop(s), loop_kind)
+            a = s_hop.acc[n]
+            turns = a * w < 0
+            small = turns & (w * w <= 2.0 * theta_catch * jnp.abs(a))
+            caught = sys.trap & ((jnp.abs(w) <= v_catch) | small)
+            return lax.cond(caught, lambda x: _settle(sys, catch(x), loop_kind),
+                            lambda x: s_hop, s)
+
         def slip(s):
-            return _release(sys, s, n_s, s_plus)
+            return _settle(sys, _release(sys, s, n_s, s_plus), loop_kind)
 
-        new = lax.switch(kind, (hop, catch, slip), s)
-        return _settle(sys, new, loop_kind)
+        return lax.cond(tau_c <= tau_s, crossing, slip, s)
 
-    def maybe_event(_):
+    def first_event(_):
+        # a sample outside the cell, or a force outside the bounds at the end, implies an
+        # event in (0, 1]: no second check needed
         tau_c, n_c, b_c = _first_crossing(c, sys.phi_s, ~st.held)
         tau_s, n_s, s_plus = _slip_time(st.react, r1, sys.lower, sys.upper, eligible)
-        tau = jnp.minimum(tau_c, tau_s)
-        return lax.cond(tau <= 1.0, lambda _: event(tau, tau_c, n_c, b_c, tau_s, n_s, s_plus),
-                        no_event, None)
+        return event(jnp.minimum(tau_c, tau_s), tau_c, n_c, b_c, tau_s, n_s, s_plus)
 
-    return lax.cond(maybe_cross | maybe_slip, maybe_event, no_event, None)
+    return lax.cond(maybe_cross | maybe_slip, first_event, no_event, None)
 
 
 # ---------------------------------------------------------------- public
@@ -332,10 +350,16 @@ def init_state(sys: System, theta, omega, held, loop_kind: str = "lax") -> PileS
     return refresh(sys, st, loop_kind)
 
 
-def advance(sys: System, st: PileState, n_steps: int, dt, v_catch, loop_kind: str = "lax"):
-    """Advance by ``n_steps`` grid steps of ``dt`` (events handled inside). A run needing more
-    than ``MAX_ITER_PER_STEP`` sub-steps per grid step on average is stopped and flagged
-    (``stalled`` counts it); time is never skipped silently."""
+def advance(sys: System, st: PileState, n_steps: int, dt, v_catch=1e-3, loop_kind: str = "lax",
+            *, theta_catch=THETA_CATCH):
+    """Advance by ``n_steps`` grid steps of ``dt`` (events handled inside).
+
+    A layer reaching its trap point re-indexes, unless it is oscillating about the trap with
+    vanishing amplitude: |theta'| <= ``v_catch`` (rad per time unit), or the force beyond the
+    kink turns it back within an excursion theta'^2 / (2 |theta''|) <= ``theta_catch`` (rad);
+    then it is caught (comes to rest; the energy removed counts as dissipated). A run needing more than ``MAX_ITER_PER_STEP`` sub-steps per grid
+    step on average is stopped and flagged (``stalled`` counts it); time is never skipped
+    silently."""
     if isinstance(n_steps, int) and n_steps == 0:
         return st
     target = st.step + n_steps
@@ -345,7 +369,7 @@ def advance(sys: System, st: PileState, n_steps: int, dt, v_catch, loop_kind: st
         return (s.step < target) & (s.n_iter < cap)
 
     def body(s):
-        return _iterate(sys, s, dt, v_catch, loop_kind)
+        return _iterate(sys, s, dt, v_catch, loop_kind, theta_catch)
 
     max_steps = n_steps * MAX_ITER_PER_STEP if isinstance(n_steps, int) else None
     st = eqxi.while_loop(cond, body, st, max_steps=max_steps, kind=loop_kind)
