@@ -230,9 +230,18 @@ class _Progress:
             _sys.stderr.flush()
 
 
-def _broadcast_params(params: Params, size: int) -> Params:
-    f = lambda x: jnp.broadcast_to(jnp.asarray(x, _dtype()), (size,))
-    return Params(N=params.N, phi=f(params.phi), phi_s=f(params.phi_s), rho=f(params.rho), J=f(params.J))
+def _batch_params(params: Params, A: int, R: int) -> Params:
+    """Leaves that vary over the A parameter sets become (A * R,) arrays (each set repeated
+    for its R replicas); the others stay scalars, shared by the whole batch (so K, K^-1 are
+    built once and the products are matrix-matrix, not a batch of matrix-vector)."""
+    def f(x):
+        x = jnp.asarray(x, _dtype())
+        return jnp.repeat(jnp.broadcast_to(x, (A,)), R) if x.ndim else x
+    return jax.tree_util.tree_map(f, params)
+
+
+def _axes(params: Params):
+    return jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) else None, params)
 
 
 def _split_run(run: RunSpec):
@@ -259,7 +268,7 @@ def _start_batch(params: Params, keys, static, dyn):
     def one(p, key):
         sys = make_system(p, trap=run.model == "trap", dtype=_dtype())
         return _start(sys, key, run, "lax")
-    return jax.vmap(one)(params, keys)
+    return jax.vmap(one, in_axes=(_axes(params), 0))(params, keys)
 
 
 @eqx.filter_jit
@@ -269,12 +278,13 @@ def _advance_batch(params: Params, carry: _Carry, n_steps, static, dyn):
     def one(p, c):
         sys = make_system(p, trap=run.model == "trap", dtype=_dtype())
         return _advance(sys, c, n_steps, run, "lax")
-    return jax.vmap(one)(params, carry)
+    return jax.vmap(one, in_axes=(_axes(params), 0))(params, carry)
 
 
 @eqx.filter_jit
 def _marks_batch(params: Params, carry: _Carry):
-    return jax.vmap(lambda p, c: model.displacement(c.st.theta, c.st.k, p.phi_s))(params, carry)
+    return jax.vmap(lambda p, c: model.displacement(c.st.theta, c.st.k, p.phi_s),
+                    in_axes=(_axes(params), 0))(params, carry)
 
 
 def _check_inputs(params: Params, run: RunSpec):
@@ -292,8 +302,7 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     with a leading (A, R) shape, the wall time (integration only) and the compile time."""
     A = int(np.size(np.asarray(params.phi)))
     R = run.replicas
-    flat = _broadcast_params(params, A)
-    flat = jax.tree_util.tree_map(lambda x: jnp.repeat(x, R), flat)  # (A*R,)
+    flat = _batch_params(params, A, R)
     base = jax.random.PRNGKey(run.seed)
     keys = jnp.stack([jax.random.fold_in(base, r) for r in range(R)] * A)
     n_tr = run.n_steps(run.t_transient)

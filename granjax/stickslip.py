@@ -123,8 +123,9 @@ def _crossing_candidates(c, phi_s, free):
     out = (jnp.abs(vals[1:]) > phi_s) & free[None, :]
     has = jnp.any(out, axis=0)
     j = jnp.argmax(out, axis=0)  # first sample outside: tau in (j/m, (j+1)/m]
-    v_in = jnp.take_along_axis(vals, j[None], 0)[0]
-    v_out = jnp.take_along_axis(vals, j[None] + 1, 0)[0]
+    rows = jnp.arange(m + 1)[:, None]
+    v_in = jnp.sum(jnp.where(rows == j[None], vals, 0.0), 0)  # masks, not gathers: cheap
+    v_out = jnp.sum(jnp.where(rows == j[None] + 1, vals, 0.0), 0)  # under vmap on CPU
     b = jnp.where(v_out > 0, phi_s, -phi_s)
     frac = jnp.clip((b - v_in) / jnp.where(v_out != v_in, v_out - v_in, 1.0), 0.0, 1.0)
     est = jnp.where(has, (j + frac) / m, jnp.inf)
@@ -155,16 +156,17 @@ def _first_crossing(c, phi_s, free):
         step = (_horner(cs, tau) - bs) / jnp.where(d != 0, d, 1.0)
         tau = jnp.clip(tau - step, lo, hi)
     tau = jnp.where(has, lax.stop_gradient(tau), jnp.inf)
-    n = jnp.argmin(tau)
-    tau_n = tau[n]
+    e = _argmin_mask(tau)
+    tau_n = jnp.min(tau)
+    b_n = _pick(b, e)
     # Gradient of the event time by the implicit function theorem, d tau = -d p / p': a
     # Newton correction whose value is removed, so the located time itself is unchanged.
     found = jnp.isfinite(tau_n)
     t_safe = jnp.where(found, tau_n, 0.0)  # no inf inside the (discarded) branch: NaN-free grads
-    d = _horner_d(cs[:, n], t_safe)
-    corr = -(_horner(c[:, n], t_safe) - b[n]) / jnp.where(d != 0, d, 1.0)
+    d = _horner_d(cs @ e, t_safe)
+    corr = -(_horner(c @ e, t_safe) - b_n) / jnp.where(d != 0, d, 1.0)
     corr = jnp.where(found, corr, 0.0)
-    return tau_n + (corr - lax.stop_gradient(corr)), n, b[n]
+    return tau_n + (corr - lax.stop_gradient(corr)), e, b_n
 
 
 def _slip_time(r0, r1, lower, upper, eligible):
@@ -176,8 +178,8 @@ def _slip_time(r0, r1, lower, upper, eligible):
     t_up = first(r0 - upper, r1 - upper)
     t_lo = first(lower - r0, lower - r1)
     t = jnp.minimum(t_up, t_lo)
-    n = jnp.argmin(t)
-    return t[n], n, t_up[n] <= t_lo[n]
+    e = _argmin_mask(t)
+    return jnp.min(t), e, _pick(jnp.where(t_up <= t_lo, 1.0, 0.0), e) > 0.5
 
 
 # ---------------------------------------------------------------- held-set updates
@@ -188,30 +190,44 @@ def _safe(x):
     return jnp.where(x > 0, x, 1.0)
 
 
-def _catch_P(P, n):
-    """Add layer n to the held set: P <- P - P e_n e_n^T P / P_nn, row/column n zeroed."""
-    col = P[:, n]
-    P = P - jnp.outer(col, col) / _safe(P[n, n])
-    keep = jnp.arange(P.shape[0]) != n
-    return P * (keep[:, None] & keep[None, :])
+def _argmin_mask(x):
+    """One-hot (float) mask of the first minimum of x. Layers are selected by masks rather
+    than by indexing: a batched index becomes a gather/scatter under vmap, slow on CPU."""
+    return (jnp.arange(x.shape[-1]) == jnp.argmin(x)).astype(jnp.result_type(float))
 
 
-def _release_P(P, K, n):
-    """Remove layer n from the held set (block inverse with the Schur complement)."""
-    kn = K[:, n]
+def _pick(x, e):
+    """x_n for the layer of the one-hot mask e (inf/NaN elsewhere in x are ignored)."""
+    return jnp.sum(jnp.where(e > 0, x, 0.0))
+
+
+def _catch_P(P, e):
+    """Add layer n (mask e) to the held set: P <- P - P e_n e_n^T P / P_nn, row/column n
+    zeroed."""
+    col = P @ e
+    P = P - jnp.outer(col, col) / _safe(e @ col)
+    keep = 1.0 - e
+    return P * (keep[:, None] * keep[None, :])
+
+
+def _release_P(P, K, e):
+    """Remove layer n (mask e) from the held set (block inverse with the Schur complement)."""
+    kn = K @ e
     Pb = P @ kn
-    s = K[n, n] - kn @ Pb
-    u = Pb - jax.nn.one_hot(n, P.shape[0], dtype=P.dtype)
+    s = e @ kn - kn @ Pb
+    u = Pb - e
     return P + jnp.outer(u, u) / _safe(s)
 
 
-def _release(sys: System, st: PileState, n, to_plus):
-    """Release held layer n onto the +phi_s side (forward, k += 1) or the -phi_s side."""
+def _release(sys: System, st: PileState, e, to_plus):
+    """Release held layer n (mask e) onto the +phi_s side (forward, k += 1) or the -phi_s
+    side."""
+    m = e > 0
     return eqx.tree_at(
         lambda s: (s.P, s.held, s.fresh, s.theta, s.k, s.n_slips), st,
-        (_release_P(st.P, sys.K, n), st.held.at[n].set(False), st.fresh.at[n].set(False),
-         st.theta.at[n].set(jnp.where(to_plus, sys.phi_s, -sys.phi_s)),
-         st.k.at[n].add(jnp.where(to_plus, 1.0, 0.0)), st.n_slips + 1))
+        (_release_P(st.P, sys.K, e), st.held & ~m, st.fresh & ~m,
+         jnp.where(m, jnp.where(to_plus, sys.phi_s, -sys.phi_s), st.theta),
+         st.k + e * jnp.where(to_plus, 1.0, 0.0), st.n_slips + 1))
 
 
 def _violation(sys: System, react, held):
@@ -232,9 +248,8 @@ def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
 
     def body(carry):
         s, i = carry
-        v = _violation(sys, s.react, s.held)
-        n = jnp.argmax(v)
-        s = _release(sys, s, n, s.react[n] > sys.upper)
+        e = _argmin_mask(-_violation(sys, s.react, s.held))
+        s = _release(sys, s, e, _pick(s.react, e) > sys.upper)
         return evaluate(s), i + 1
 
     st, _ = eqxi.while_loop(cond, body, (evaluate(st), jnp.array(0)), max_steps=sys.N,
@@ -281,41 +296,52 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
                       rate_d(om1, a1), h)
         s = eqx.tree_at(lambda x: (x.t, x.theta, x.omega, x.dissipated, x.n_iter), st,
                         (st.t + tt * h, th_e, om_e, _horner(cD, tt), st.n_iter + 1))
-        # --- a free layer reaches its trap point b = +-phi_s, or a held layer slips
-        n, b = n_c, b_c
-        w = om_e[n]
+        # --- a free layer reaches its trap point b = +-phi_s (crossing), or a held layer's
+        # force leaves the bounds (slip). All variants are built with masks and one rank-one
+        # update of P, then settled once: no nested branches, which under vmap would all run.
+        crossing = tau_c <= tau_s
+        e = jnp.where(crossing, n_c, n_s)  # one-hot mask of the layer concerned
+        m = e > 0
+        b = b_c
+        w = _pick(om_e, e)
+        # Re-index, then look where the layer goes: if the force beyond the kink turns it back
+        # within an excursion w^2 / (2 |theta''|) <= theta_catch (or it is slower than
+        # v_catch), it oscillates about its trap with vanishing amplitude: catch it instead.
+        th_hop = jnp.where(m, -b, th_e)
+        a = _pick(_acc(sys, s.P, th_hop, om_e), e)
+        small = (a * w < 0) & (w * w <= 2.0 * theta_catch * jnp.abs(a))
+        caught = crossing & sys.trap & ((jnp.abs(w) <= v_catch) | small)
+        hop = crossing & ~caught
+        slip = ~crossing
+        to_plus = s_plus
 
-        def hop(s):
-            return eqx.tree_at(lambda x: (x.theta, x.k, x.n_hops), s,
-                               (s.theta.at[n].set(-b), s.k.at[n].add(jnp.where(b < 0, 1.0, -1.0)),
-                                s.n_hops + 1))
+        col = s.P @ e
+        pnn = _safe(e @ col)
+        kn = sys.K @ e
+        Pb = s.P @ kn
+        schur = _safe(e @ kn - kn @ Pb)
+        # catch: P - P e e^T P / P_nn with row/column n zeroed; release: P + u u^T / schur
+        u = jnp.where(slip, Pb - e, col)
+        coef = jnp.where(slip, 1.0 / schur, jnp.where(caught, -1.0 / pnn, 0.0))
+        keep = jnp.where(caught, 1.0 - e, 1.0)
+        P = (s.P + coef * jnp.outer(u, u)) * (keep[:, None] * keep[None, :])
 
-        def catch(s):
-            pnn = _safe(s.P[n, n])
-            om_c = (s.omega - s.P[:, n] * (w / pnn)).at[n].set(0.0)
-            return eqx.tree_at(
-                lambda x: (x.theta, x.omega, x.k, x.held, x.fresh, x.P, x.dissipated, x.n_catches),
-                s, (s.theta.at[n].set(-sys.phi_s), om_c,
-                    s.k.at[n].add(jnp.where(b > 0, -1.0, 0.0)), s.held.at[n].set(True),
-                    s.fresh.at[n].set(True), _catch_P(s.P, n),
-                    s.dissipated + 0.5 * w * w / pnn, s.n_catches + 1))
-
-        def crossing(s):
-            # Re-index, then look at where the layer goes: if the force beyond the kink turns
-            # it back within an excursion w^2 / (2 |theta''|) <= theta_catch (or it is slower
-            # than v_catch), it is oscillating about its trap with vanishing amplitude: catch it.
-            s_hop = _settle(sys, hop(s), loop_kind)
-            a = s_hop.acc[n]
-            turns = a * w < 0
-            small = turns & (w * w <= 2.0 * theta_catch * jnp.abs(a))
-            caught = sys.trap & ((jnp.abs(w) <= v_catch) | small)
-            return lax.cond(caught, lambda x: _settle(sys, catch(x), loop_kind),
-                            lambda x: s_hop, s)
-
-        def slip(s):
-            return _settle(sys, _release(sys, s, n_s, s_plus), loop_kind)
-
-        return lax.cond(tau_c <= tau_s, crossing, slip, s)
+        theta = jnp.where(m & hop, -b, jnp.where(m & caught, -sys.phi_s,
+                          jnp.where(m & slip, jnp.where(to_plus, sys.phi_s, -sys.phi_s), th_e)))
+        dk = jnp.where(hop, jnp.where(b < 0, 1.0, -1.0),
+                       jnp.where(caught, jnp.where(b > 0, -1.0, 0.0),
+                                 jnp.where(to_plus, 1.0, 0.0)))
+        omega = jnp.where(caught, jnp.where(m, 0.0, om_e - col * (w / pnn)), om_e)
+        held = jnp.where(caught, s.held | m, jnp.where(slip, s.held & ~m, s.held))
+        fresh = jnp.where(caught, s.fresh | m, jnp.where(slip, s.fresh & ~m, s.fresh))
+        new = eqx.tree_at(
+            lambda x: (x.theta, x.omega, x.k, x.held, x.fresh, x.P, x.dissipated, x.n_hops,
+                       x.n_catches, x.n_slips), s,
+            (theta, omega, s.k + e * dk, held, fresh, P,
+             s.dissipated + jnp.where(caught, 0.5 * w * w / pnn, 0.0),
+             s.n_hops + hop.astype(s.n_hops.dtype), s.n_catches + caught.astype(s.n_hops.dtype),
+             s.n_slips + slip.astype(s.n_hops.dtype)))
+        return _settle(sys, new, loop_kind)
 
     def first_event(_):
         # a sample outside the cell, or a force outside the bounds at the end, implies an
