@@ -275,7 +275,7 @@ def _header(j: dict, sweep: bool) -> list[str]:
         f"pile: N = {j['N']}, {phi}phi_s = {j['phi_s']:g} deg, rho = {j['rho']:g}, J = {j['J']:g}",
         f"run:  start {j['start']}, seed {j['seed']}, method {j['method']}, model {j['model']}, "
         f"dt = {j['dt']:g}, t_transient = {j['t_transient']:g}, t_average = {j['t_average']:g}, "
-        f"replicas {j['replicas']}, batches {j['batches']}, v_catch = {j['v_catch']:g}, "
+        f"replicas {j['replicas']}, batches {j['batches']}, v_catch = {j['v_catch']:g}, theta_catch = {j['theta_catch']:g}, "
         f"omega0 = {j['omega0']:g}",
     ]
 
