@@ -54,6 +54,10 @@ SLIP_MARGIN = 1e-12
 """A held layer is released by the complementarity check when its force is outside the trap
 bounds by more than this (per unit weight): rounding alone never releases it."""
 
+GRAZE_TOL = 1e-9
+"""Largest excursion (rad) beyond a trap point that, when the layer is back inside by the end
+of the step, is ignored (energy error below W_n * 1.2e-9 per occurrence)."""
+
 THETA_CATCH = 1e-3
 """Default excursion (rad) below which an oscillation about a trap counts as vanished."""
 
@@ -120,7 +124,12 @@ def _crossing_candidates(c, phi_s, free):
     m = _N_SAMPLES
     taus = jnp.arange(0, m + 1, dtype=c.dtype) / m
     vals = _horner(c[:, None, :], taus[:, None])  # (m + 1, N); row 0 is theta0
-    out = (jnp.abs(vals[1:]) > phi_s) & free[None, :]
+    # A grazing excursion (out by at most GRAZE_TOL and back inside by the end of the step) is
+    # no crossing: a layer resting on its trap point with a round-off velocity would otherwise
+    # be caught, released and caught again at one instant, each catch kicking its neighbours.
+    excursion = jnp.max(jnp.abs(vals[1:]), axis=0) - phi_s
+    grazing = (excursion <= GRAZE_TOL) & (jnp.abs(vals[-1]) <= phi_s)
+    out = (jnp.abs(vals[1:]) > phi_s) & (free & ~grazing)[None, :]
     has = jnp.any(out, axis=0)
     j = jnp.argmax(out, axis=0)  # first sample outside: tau in (j/m, (j+1)/m]
     rows = jnp.arange(m + 1)[:, None]
@@ -235,6 +244,37 @@ def _violation(sys: System, react, held):
     return jnp.where(held, v, -jnp.inf)
 
 
+def _catch_cluster(sys: System, st: PileState, v_catch, loop_kind: str) -> PileState:
+    """After a catch, also catch every other free layer resting on its trap point with
+    |theta'| <= v_catch (one after the other, each an inelastic projection whose energy counts
+    as dissipated). The complementarity problem then releases, with zero velocity, those the
+    chain pushes out. Caught one at a time, neighbours on their kinks would kick each other
+    back across them at a single instant without end."""
+    def cluster(s):
+        on_kink = jnp.abs(jnp.abs(s.theta) - sys.phi_s) <= 1e-12
+        return ~s.held & on_kink & (jnp.abs(s.omega) <= v_catch)
+
+    def body(carry):
+        s, i = carry
+        e = _argmin_mask(jnp.where(cluster(s), 0.0, 1.0))
+        m = e > 0
+        w = _pick(s.omega, e)
+        col = s.P @ e
+        pnn = _safe(e @ col)
+        up = _pick(s.theta, e) > 0  # resting on +phi_s: canonical -phi_s with one hop less
+        s = eqx.tree_at(
+            lambda x: (x.theta, x.omega, x.k, x.held, x.fresh, x.P, x.dissipated, x.n_catches),
+            s, (jnp.where(m, -sys.phi_s, s.theta),
+                jnp.where(m, 0.0, s.omega - col * (w / pnn)),
+                s.k - e * jnp.where(up, 1.0, 0.0), s.held | m, s.fresh | m, _catch_P(s.P, e),
+                s.dissipated + 0.5 * w * w / pnn, s.n_catches + 1))
+        return s, i + 1
+
+    st, _ = eqxi.while_loop(lambda c: jnp.any(cluster(c[0])) & (c[1] < sys.N), body,
+                            (st, jnp.array(0)), max_steps=sys.N, kind=loop_kind)
+    return st
+
+
 def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
     """Recompute theta'' and the held forces; release held layers whose force is outside the
     trap bounds (worst first) until none is: the held set's complementarity problem."""
@@ -341,6 +381,8 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
              s.dissipated + jnp.where(caught, 0.5 * w * w / pnn, 0.0),
              s.n_hops + hop.astype(s.n_hops.dtype), s.n_catches + caught.astype(s.n_hops.dtype),
              s.n_slips + slip.astype(s.n_hops.dtype)))
+        new = lax.cond(caught, lambda x: _catch_cluster(sys, x, v_catch, loop_kind),
+                       lambda x: x, new)
         return _settle(sys, new, loop_kind)
 
     def first_event(_):

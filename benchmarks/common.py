@@ -1,0 +1,170 @@
+"""Shared helpers: machine/version record, timing, writing the markdown and JSON outputs."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+import jax
+import numpy as np
+
+
+def _cpu_model() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.lower().startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _version(dist: str) -> str:
+    try:
+        return metadata.version(dist)
+    except metadata.PackageNotFoundError:
+        mod = __import__(dist)
+        return getattr(mod, "__version__", "unknown")
+
+
+def _git() -> dict:
+    root = Path(__file__).resolve().parent.parent
+    def run(*args):
+        try:
+            return subprocess.run(["git", *args], cwd=root, capture_output=True, text=True,
+                                  timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+    commit = run("rev-parse", "HEAD")
+    dirty = run("status", "--porcelain", "--", "granjax")
+    # the integrators change while benchmarks are written: fingerprint the sources measured
+    h = hashlib.sha256()
+    for f in sorted((root / "granjax").glob("*.py")):
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    return dict(commit=commit or "unknown", granjax_dirty=bool(dirty),
+                granjax_sha256=h.hexdigest()[:16])
+
+
+def loadavg() -> list[float] | None:
+    try:
+        return [round(x, 2) for x in os.getloadavg()]
+    except OSError:
+        return None
+
+
+def command_line() -> str:
+    """The command as typed from the repository root (``python -m benchmarks ...``)."""
+    return "python -m benchmarks " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def environment() -> dict:
+    """Machine, versions, command, date: recorded in every output."""
+    dev = jax.devices()[0]
+    return dict(
+        cpu_model=_cpu_model(),
+        cpu_count=os.cpu_count(),
+        platform=platform.platform(),
+        python=platform.python_version(),
+        jax_backend=dev.platform,
+        jax_device=str(dev.device_kind),
+        jax=_version("jax"), jaxlib=_version("jaxlib"), diffrax=_version("diffrax"),
+        equinox=_version("equinox"), numpy=np.__version__,
+        x64=bool(jax.config.jax_enable_x64),
+        command=command_line(),
+        date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
+        git=_git(),
+        loadavg_start=loadavg(),
+    )
+
+
+def env_markdown(env: dict) -> str:
+    g = env.get("git", {})
+    return "\n".join([
+        f"- command: `{env['command']}`",
+        f"- date: {env['date']}",
+        f"- machine: {env['cpu_model']}, {env['cpu_count']} cores, {env['platform']}, "
+        f"JAX backend `{env['jax_backend']}` ({env['jax_device']})",
+        f"- versions: python {env['python']}, jax {env['jax']}, jaxlib {env['jaxlib']}, "
+        f"diffrax {env['diffrax']}, equinox {env['equinox']}, numpy {env['numpy']}; "
+        f"float64 {'on' if env['x64'] else 'OFF'}",
+        f"- granjax commit: `{g.get('commit', '?')[:12]}`"
+        + (" (granjax/ had uncommitted changes)" if g.get("granjax_dirty") else "")
+        + f"; sha256 of granjax/*.py: `{g.get('granjax_sha256', '?')}`",
+        f"- load average (1, 5, 15 min) at start: {env.get('loadavg_start')}, "
+        f"at end: {env.get('loadavg_end')} (the machine is shared: timings are noisy)",
+    ])
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {str(k): _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return _jsonable(np.asarray(x).tolist())
+    if isinstance(x, (np.bool_, bool)):
+        return bool(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, (np.floating, float)):
+        x = float(x)
+        return x if math.isfinite(x) else None
+    return x
+
+
+def write_outputs(out_dir: str | Path, name: str, env: dict, payload: dict, markdown: str) -> tuple[Path, Path]:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    env = dict(env, loadavg_end=loadavg())
+    md_path, js_path = out / f"{name}.md", out / f"{name}.json"
+    md_path.write_text(markdown.replace("@@ENV@@", env_markdown(env)))
+    js_path.write_text(json.dumps(_jsonable(dict(environment=env, **payload)), indent=1) + "\n")
+    return md_path, js_path
+
+
+def block(x):
+    return jax.block_until_ready(x)
+
+
+def time_compiled(fn, args, reps: int) -> list[float]:
+    """Wall times of ``reps`` calls of an already compiled and warmed-up function."""
+    times = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        block(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def compile_and_warm(jitted, args):
+    """AOT-compile ``jitted`` for ``args`` (compile time returned separately), then run it once
+    (the warm-up run: its time is returned too, never used as a measurement)."""
+    t0 = time.perf_counter()
+    compiled = jitted.lower(*args).compile()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = block(compiled(*args))
+    t_warm = time.perf_counter() - t0
+    return compiled, out, t_compile, t_warm
+
+
+def log(msg: str) -> None:
+    stamp = time.strftime("%H:%M:%S")
+    print(f"[{stamp}] {msg}", file=sys.stderr, flush=True)
+
+
+def fmt(x, spec=".3g") -> str:
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "n/a"
+    return format(x, spec)

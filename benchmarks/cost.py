@@ -1,0 +1,261 @@
+"""Cost of the accurate ``stickslip`` integrator against the ``naive`` baseline.
+
+Protocol (per angle, one process, compilation excluded):
+
+1. A random start (``granjax.drivers.initial_state``, replica 0 of ``seed``) and a transient
+   of ``t_transient`` time units with ``stickslip`` (the library's driver pattern: chunks of
+   ``RunSpec.chunk`` steps, ``stickslip.refresh`` after each); its wall time and counters are
+   recorded.
+2. The SAME prepared state is advanced by ``t_time`` time units by ``stickslip.advance`` and by
+   ``naive.advance`` (for naive the held set is cleared, as ``initial_state`` does for that
+   method; the angles and velocities are identical). Each function is AOT-compiled (compile
+   time recorded), run once (warm-up), then timed ``reps`` times, the two methods alternating;
+   the minimum is the measurement (the median is recorded too).
+3. Reported: seconds of wall time per unit simulated time of each, the ratio stickslip/naive
+   (the project's target: <= 2 at N = 50 in a flowing run), the sub-steps (``n_iter``) per grid
+   step of stickslip, crossings, catches and slips per unit time, and the decomposition
+   ratio = (sub-steps per step) x (cost of one sub-step / cost of one naive step).
+4. The same for a batch of ``batch`` replicas (independent seeds, ``fold_in(seed, r)``) under
+   ``jax.vmap`` over states: under vmap the while loop of stickslip runs until the slowest
+   replica is done and both branches of every event ``cond`` are evaluated.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from granjax import naive, stickslip
+from granjax.params import Params, RunSpec, dt_stability_limit
+from granjax.drivers import initial_state
+from granjax.system import make_system
+
+from .common import compile_and_warm, environment, fmt, log, time_compiled, write_outputs
+
+FULL = dict(N=50, phis=[20.0, 24.0, 30.0, 45.0], dt=0.01, t_transient=200.0, t_time=100.0,
+            reps=3, batch=16, seed=0)
+QUICK = dict(N=10, phis=[24.0], dt=0.01, t_transient=2.0, t_time=1.0, reps=2, batch=2, seed=0)
+TARGET_RATIO = 2.0
+
+
+def _to_naive(st):
+    """The same state for the naive method: nothing held (naive ignores P)."""
+    return eqx.tree_at(lambda s: (s.held, s.P), st, (jnp.zeros_like(st.held), jnp.zeros_like(st.P)))
+
+
+def _catch_kw(run: RunSpec) -> dict:
+    """Catch criteria beyond v_catch that this version of the library has (theta_catch)."""
+    return {k: getattr(run, k) for k in ("theta_catch",) if hasattr(run, k)}
+
+
+def _make_fns(run: RunSpec, n_tr_chunks: int, n_time: int, batched: bool):
+    dt, v_catch, chunk = run.dt, run.v_catch, run.chunk
+    kw = _catch_kw(run)
+
+    def transient(sys, st):
+        def body(_, s):
+            s = stickslip.advance(sys, s, chunk, dt, v_catch, **kw)
+            return stickslip.refresh(sys, s)
+        return lax.fori_loop(0, n_tr_chunks, body, st)
+
+    def ss(sys, st):
+        return stickslip.advance(sys, st, n_time, dt, v_catch, **kw)
+
+    def nv(sys, st):
+        return naive.advance(sys, st, n_time, dt)
+
+    wrap = (lambda f: jax.jit(jax.vmap(f, in_axes=(None, 0)))) if batched else jax.jit
+    return wrap(transient), wrap(ss), wrap(nv)
+
+
+def _delta(a, b, name):
+    return np.asarray(getattr(b, name)) - np.asarray(getattr(a, name))
+
+
+def _surface_velocity(sys, st0, st1, T):
+    dx = np.asarray(sys.displacement(st1.theta, st1.k)) - np.asarray(sys.displacement(st0.theta, st0.k))
+    return np.cumsum(dx, axis=-1)[..., -1] / T
+
+
+def _check(st, what):
+    bad = ~np.all(np.isfinite(np.asarray(st.theta))) or ~np.all(np.isfinite(np.asarray(st.omega)))
+    if bad or np.any(np.asarray(st.stalled) > 0):
+        raise RuntimeError(f"{what}: the state is non-finite or the run stalled")
+
+
+def measure(phi_deg: float, cfg: dict, batched: bool) -> dict:
+    N, dt, reps = cfg["N"], cfg["dt"], cfg["reps"]
+    params = Params.from_degrees(N=N, phi=phi_deg)
+    run = RunSpec(dt=dt, seed=cfg["seed"])
+    if cfg.get("v_catch") is not None:
+        run = RunSpec(dt=dt, seed=cfg["seed"], v_catch=cfg["v_catch"])
+    cfg["v_catch_used"] = run.v_catch
+    cfg["catch_kw_used"] = _catch_kw(run)
+    run.check_stable(params)
+    sys = make_system(params, trap=True)
+    n_tr_chunks = max(1, run.n_steps(cfg["t_transient"]) // run.chunk)
+    n_time = run.n_steps(cfg["t_time"])
+    T_tr, T = n_tr_chunks * run.chunk * dt, n_time * dt
+    B = cfg["batch"] if batched else 1
+    base = jax.random.PRNGKey(cfg["seed"])
+    if batched:
+        keys = jnp.stack([jax.random.fold_in(base, r) for r in range(B)])
+        st0 = jax.vmap(lambda k: initial_state(sys, k, run))(keys)
+    else:
+        st0 = initial_state(sys, jax.random.fold_in(base, 0), run)
+    f_tr, f_ss, f_nv = _make_fns(run, n_tr_chunks, n_time, batched)
+
+    # -- transient (stickslip), recorded
+    t0 = time.perf_counter()
+    c_tr, st, comp_tr, wall_tr = compile_and_warm(f_tr, (sys, st0))
+    _check(st, f"transient at phi = {phi_deg}")
+    transient = dict(
+        t=T_tr, wall_s=wall_tr, compile_s=comp_tr,
+        sub_steps_per_step=float(np.mean(_delta(st0, st, "n_iter"))) / (n_tr_chunks * run.chunk),
+        crossings_per_t=float(np.mean(_delta(st0, st, "n_hops"))) / T_tr,
+        catches_per_t=float(np.mean(_delta(st0, st, "n_catches"))) / T_tr,
+        held_at_end=np.asarray(st.held).sum(-1),
+    )
+    log(f"  transient {T_tr:g} t.u. (B = {B}): {wall_tr:.2f} s (+{comp_tr:.2f} s compile), "
+        f"held at end {transient['held_at_end']}")
+    st_nv = _to_naive(st)
+
+    # -- timed advances of the same state
+    c_ss, out_ss, comp_ss, warm_ss = compile_and_warm(f_ss, (sys, st))
+    c_nv, out_nv, comp_nv, warm_nv = compile_and_warm(f_nv, (sys, st_nv))
+    _check(out_ss, f"stickslip at phi = {phi_deg}")
+    t_ss, t_nv = [], []
+    for _ in range(reps):
+        t_ss += time_compiled(c_ss, (sys, st), 1)
+        t_nv += time_compiled(c_nv, (sys, st_nv), 1)
+    ss_s, nv_s = min(t_ss), min(t_nv)
+
+    iters = _delta(st, out_ss, "n_iter")  # (B,) or ()
+    sub_per_step = iters / n_time
+    # the batched while loop runs max over replicas iterations
+    loop_iters = float(np.max(iters))
+    res = dict(
+        phi=phi_deg, N=N, dt=dt, v_catch=run.v_catch, **_catch_kw(run), batch=B, t_time=T, n_steps=n_time, reps=reps,
+        dt_stability_limit=dt_stability_limit(params, run.omega0),
+        transient=transient,
+        stickslip=dict(times_s=t_ss, min_s=ss_s, median_s=statistics.median(t_ss),
+                       compile_s=comp_ss, warmup_s=warm_ss, s_per_t=ss_s / T,
+                       s_per_t_per_replica=ss_s / T / B),
+        naive=dict(times_s=t_nv, min_s=nv_s, median_s=statistics.median(t_nv),
+                   compile_s=comp_nv, warmup_s=warm_nv, s_per_t=nv_s / T,
+                   s_per_t_per_replica=nv_s / T / B,
+                   crossings_per_t=float(np.mean(_delta(st_nv, out_nv, "n_hops"))) / T),
+        ratio=ss_s / nv_s,
+        ratio_median=statistics.median(t_ss) / statistics.median(t_nv),
+        target_met=bool(ss_s / nv_s <= TARGET_RATIO),
+        sub_steps_per_step=float(np.mean(sub_per_step)),
+        sub_steps_per_step_max=float(np.max(sub_per_step)),
+        crossings_per_t=float(np.mean(_delta(st, out_ss, "n_hops"))) / T,
+        catches_per_t=float(np.mean(_delta(st, out_ss, "n_catches"))) / T,
+        slips_per_t=float(np.mean(_delta(st, out_ss, "n_slips"))) / T,
+        held_at_start=float(np.mean(np.asarray(st.held).sum(-1))),
+        held_at_end=float(np.mean(np.asarray(out_ss.held).sum(-1))),
+        v_surface=float(np.mean(_surface_velocity(sys, st, out_ss, T))),
+        max_omega_dt=float(np.max(np.abs(np.asarray(out_ss.omega)))) * dt,
+    )
+    # ratio = (loop iterations per step) x (cost of one iteration / cost of one naive step)
+    res["us_per_sub_step"] = 1e6 * ss_s / loop_iters
+    res["us_per_naive_step"] = 1e6 * nv_s / n_time
+    res["sub_step_cost_over_naive_step"] = res["us_per_sub_step"] / res["us_per_naive_step"]
+    if batched:
+        res["vmap_efficiency_stickslip"] = None  # filled in by run() from the single runs
+        res["vmap_efficiency_naive"] = None
+    log(f"  {'batch' if batched else 'single'} phi = {phi_deg:g}: stickslip {ss_s / T:.4g} s/t.u., "
+        f"naive {nv_s / T:.4g} s/t.u., ratio {ss_s / nv_s:.2f}, sub-steps/step "
+        f"{res['sub_steps_per_step']:.2f} (times ss {[round(x, 3) for x in t_ss]}, "
+        f"nv {[round(x, 4) for x in t_nv]})")
+    return res
+
+
+def run(quick: bool, out: str, overrides: dict | None = None) -> dict:
+    cfg = dict(QUICK if quick else FULL)
+    cfg.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    env = environment()
+    log(f"cost: {cfg}")
+    single, batch = [], []
+    name = "cost_quick" if quick else "cost"
+    n_total = len(cfg["phis"]) * (2 if cfg["batch"] > 1 else 1)
+
+    def save():  # after every measurement: a long run leaves its partial results behind
+        partial = len(single) + len(batch) < n_total
+        return write_outputs(out, name, env, dict(config=cfg, target_ratio=TARGET_RATIO, partial=partial,
+                                                  single=single, batch=batch),
+                             _markdown(cfg, single, batch, quick, partial))
+
+    for phi in cfg["phis"]:
+        single.append(measure(phi, cfg, batched=False))
+        paths = save()
+    if cfg["batch"] > 1:
+        for phi, s in zip(cfg["phis"], single):
+            b = measure(phi, cfg, batched=True)
+            # batch wall time / (B x single wall time): < 1 means vmap pays off
+            b["vmap_efficiency_stickslip"] = b["stickslip"]["min_s"] / (b["batch"] * s["stickslip"]["min_s"])
+            b["vmap_efficiency_naive"] = b["naive"]["min_s"] / (b["batch"] * s["naive"]["min_s"])
+            batch.append(b)
+            paths = save()
+    log(f"cost: wrote {paths[0]} and {paths[1]}")
+    return dict(single=single, batch=batch)
+
+
+def _markdown(cfg, single, batch, quick, partial=False) -> str:
+    L = [f"# Cost: stickslip vs naive{' (quick smoke run: not a measurement)' if quick else ''}"
+         f"{' (partial: still running)' if partial else ''}", "",
+         "@@ENV@@", "",
+         f"Setup: N = {cfg['N']}, reference case (rho = 1, phi_s = 40 deg, J = 0.5), dt = {cfg['dt']}, "
+         f"v_catch = {cfg.get('v_catch_used', float('nan')):g}"
+         + "".join(f", {k} = {v:g}" for k, v in cfg.get("catch_kw_used", {}).items())
+         + f" (RunSpec defaults unless --v-catch). Random start (seed {cfg['seed']}), transient of {cfg['t_transient']:g} time "
+         f"units with stickslip, then the same state advanced by {cfg['t_time']:g} time units with "
+         f"each method; compile excluded, one warm-up run, then {cfg['reps']} timed runs per method "
+         "(alternating), minimum reported. `s/t.u.` = wall seconds per unit simulated time.", "",
+         f"Target: ratio stickslip/naive <= {TARGET_RATIO:g} at N = 50 in a flowing run.", "",
+         "## Single runs", "",
+         "| phi (deg) | stickslip s/t.u. | naive s/t.u. | ratio (min) | ratio (median) | target <= 2 met | "
+         "sub-steps / step | crossings / t.u. | catches / t.u. | slips / t.u. | held layers at start | "
+         "v_surface | us / sub-step | us / naive step |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in single:
+        L.append(f"| {r['phi']:g} | {fmt(r['stickslip']['s_per_t'], '.4g')} | {fmt(r['naive']['s_per_t'], '.4g')} | "
+                 f"**{r['ratio']:.2f}** | {r['ratio_median']:.2f} | {'yes' if r['target_met'] else 'NO'} | "
+                 f"{r['sub_steps_per_step']:.3f} | {r['crossings_per_t']:.1f} | {r['catches_per_t']:.3g} | "
+                 f"{r['slips_per_t']:.3g} | {r['held_at_start']:g} | {r['v_surface']:.3g} | "
+                 f"{r['us_per_sub_step']:.1f} | {r['us_per_naive_step']:.1f} |")
+    L += ["", "Decomposition: ratio = (sub-steps per grid step) x (cost of one stickslip sub-step / "
+          "cost of one naive step); the last two columns give the second factor.", "",
+          "| phi (deg) | stickslip compile (s) | naive compile (s) | transient wall (s) | transient sub-steps / step | "
+          "transient crossings / t.u. | naive crossings / t.u. (timed window) |",
+          "|---|---|---|---|---|---|---|"]
+    for r in single:
+        tr = r["transient"]
+        L.append(f"| {r['phi']:g} | {r['stickslip']['compile_s']:.2f} | {r['naive']['compile_s']:.2f} | "
+                 f"{tr['wall_s']:.2f} | {tr['sub_steps_per_step']:.3f} | {tr['crossings_per_t']:.1f} | "
+                 f"{r['naive']['crossings_per_t']:.1f} |")
+    if batch:
+        B = batch[0]["batch"]
+        L += ["", f"## vmapped batch of {B} replicas (`jax.vmap` over states)", "",
+              "Times are for the whole batch; per replica = divided by B. vmap efficiency = batch "
+              "time / (B x single-run time): below 1, the batch is cheaper per replica than single runs.", "",
+              "| phi (deg) | stickslip s/t.u. (batch) | naive s/t.u. (batch) | ratio (min) | target <= 2 met | "
+              "stickslip s/t.u. per replica | naive s/t.u. per replica | sub-steps / step (mean) | "
+              "sub-steps / step (max replica) | vmap efficiency stickslip | vmap efficiency naive |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for r in batch:
+            L.append(f"| {r['phi']:g} | {r['stickslip']['s_per_t']:.4g} | {r['naive']['s_per_t']:.4g} | "
+                     f"**{r['ratio']:.2f}** | {'yes' if r['target_met'] else 'NO'} | "
+                     f"{r['stickslip']['s_per_t_per_replica']:.4g} | {r['naive']['s_per_t_per_replica']:.4g} | "
+                     f"{r['sub_steps_per_step']:.3f} | {r['sub_steps_per_step_max']:.3f} | "
+                     f"{r['vmap_efficiency_stickslip']:.2f} | {r['vmap_efficiency_naive']:.2f} |")
+    L += ["", "Raw numbers (every repetition, compile and warm-up times, transient counters): "
+          f"`{'cost_quick' if quick else 'cost'}.json`.", ""]
+    return "\n".join(L)
