@@ -275,24 +275,47 @@ def _catch_cluster(sys: System, st: PileState, v_catch, loop_kind: str) -> PileS
     return st
 
 
+def _wrong_way(sys: System, s: PileState):
+    """How hard a free layer resting on its trap point with zero velocity is pushed back
+    across the kink (theta''_n pointing out of its cell); -inf where that is not the case.
+    Such a layer, released together with its neighbours, must be held again."""
+    at_kink = ~s.held & (s.omega == 0.0) & (jnp.abs(s.theta) == sys.phi_s)
+    out = jnp.where(s.theta > 0, s.acc, -s.acc)
+    return jnp.where(at_kink & (out > 0), out, -jnp.inf)
+
+
 def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
-    """Recompute theta'' and the held forces; release held layers whose force is outside the
-    trap bounds (worst first) until none is: the held set's complementarity problem."""
+    """Recompute theta'' and the held forces and settle the held set's complementarity
+    problem: release held layers whose force is outside the trap bounds, and hold again layers
+    just released (resting on their kink, zero velocity) that the chain now pushes back across
+    it, the worst first, until neither happens (at most 2N pivots)."""
     def evaluate(s):
         acc = _acc(sys, s.P, s.theta, s.omega)
         return eqx.tree_at(lambda x: (x.acc, x.react), s, (acc, _reaction(sys, acc, s.held)))
 
     def cond(carry):
         s, i = carry
-        return (jnp.max(_violation(sys, s.react, s.held)) > SLIP_MARGIN) & (i < sys.N)
+        bad = (jnp.max(_violation(sys, s.react, s.held)) > SLIP_MARGIN) | \
+            (jnp.max(_wrong_way(sys, s)) > SLIP_MARGIN)
+        return bad & (i < 2 * sys.N)
 
     def body(carry):
         s, i = carry
-        e = _argmin_mask(-_violation(sys, s.react, s.held))
-        s = _release(sys, s, e, _pick(s.react, e) > sys.upper)
+        v = _violation(sys, s.react, s.held)
+        ww = _wrong_way(sys, s)
+        release = jnp.max(v) > SLIP_MARGIN
+        e_rel = _argmin_mask(-v)
+        released = _release(sys, s, e_rel, _pick(s.react, e_rel) > sys.upper)
+        e_hold = _argmin_mask(-ww)
+        m = e_hold > 0
+        up = _pick(s.theta, e_hold) > 0  # resting on +phi_s: canonical -phi_s, one hop less
+        held = eqx.tree_at(lambda x: (x.theta, x.k, x.held, x.P), s,
+                           (jnp.where(m, -sys.phi_s, s.theta), s.k - e_hold * jnp.where(up, 1.0, 0.0),
+                            s.held | m, _catch_P(s.P, e_hold)))
+        s = jax.tree_util.tree_map(lambda x, y: jnp.where(release, x, y), released, held)
         return evaluate(s), i + 1
 
-    st, _ = eqxi.while_loop(cond, body, (evaluate(st), jnp.array(0)), max_steps=sys.N,
+    st, _ = eqxi.while_loop(cond, body, (evaluate(st), jnp.array(0)), max_steps=2 * sys.N,
                             kind=loop_kind)
     return st
 
