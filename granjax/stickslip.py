@@ -288,20 +288,22 @@ def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
     """Recompute theta'' and the held forces and settle the held set's complementarity
     problem: release held layers whose force is outside the trap bounds, and hold again layers
     just released (resting on their kink, zero velocity) that the chain now pushes back across
-    it, the worst first, until neither happens (at most 2N pivots)."""
+    it, the worst first, until neither happens (at most 2N pivots). Layers caught or held again
+    during the current grid step (``fresh``) are not released before the next one: a force
+    sitting on its bound would otherwise be caught and released without end at one instant."""
     def evaluate(s):
         acc = _acc(sys, s.P, s.theta, s.omega)
         return eqx.tree_at(lambda x: (x.acc, x.react), s, (acc, _reaction(sys, acc, s.held)))
 
     def cond(carry):
         s, i = carry
-        bad = (jnp.max(_violation(sys, s.react, s.held)) > SLIP_MARGIN) | \
+        bad = (jnp.max(_violation(sys, s.react, s.held & ~s.fresh)) > SLIP_MARGIN) | \
             (jnp.max(_wrong_way(sys, s)) > SLIP_MARGIN)
         return bad & (i < 2 * sys.N)
 
     def body(carry):
         s, i = carry
-        v = _violation(sys, s.react, s.held)
+        v = _violation(sys, s.react, s.held & ~s.fresh)
         ww = _wrong_way(sys, s)
         release = jnp.max(v) > SLIP_MARGIN
         e_rel = _argmin_mask(-v)
@@ -309,9 +311,11 @@ def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
         e_hold = _argmin_mask(-ww)
         m = e_hold > 0
         up = _pick(s.theta, e_hold) > 0  # resting on +phi_s: canonical -phi_s, one hop less
-        held = eqx.tree_at(lambda x: (x.theta, x.k, x.held, x.P), s,
+        # held again, and fresh: not released by slip detection before the next grid step
+        # (else a force sitting on its bound would be released and re-held at one instant)
+        held = eqx.tree_at(lambda x: (x.theta, x.k, x.held, x.fresh, x.P), s,
                            (jnp.where(m, -sys.phi_s, s.theta), s.k - e_hold * jnp.where(up, 1.0, 0.0),
-                            s.held | m, _catch_P(s.P, e_hold)))
+                            s.held | m, s.fresh | m, _catch_P(s.P, e_hold)))
         s = jax.tree_util.tree_map(lambda x, y: jnp.where(release, x, y), released, held)
         return evaluate(s), i + 1
 
