@@ -111,13 +111,6 @@ def _horner_d(c, tau):
     return p
 
 
-def _cubic_hermite(y0, dy0, y1, dy1, tau):
-    """Cubic Hermite in tau with derivatives dy = h y'."""
-    t2, t3 = tau * tau, tau * tau * tau
-    return ((2 * t3 - 3 * t2 + 1) * y0 + (t3 - 2 * t2 + tau) * dy0
-            + (-2 * t3 + 3 * t2) * y1 + (t3 - t2) * dy1)
-
-
 def _crossing_candidates(c, phi_s, free):
     """Sample the interpolants at tau = j/m: which free layers leave [-phi_s, phi_s] in the
     step, and a linear estimate of when. Returns (any, estimated tau per layer, bracket lo)."""
