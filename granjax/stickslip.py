@@ -237,6 +237,16 @@ def _violation(sys: System, react, held):
     return jnp.where(held, v, -jnp.inf)
 
 
+def _hold_at_kink(sys: System, s: PileState, e) -> PileState:
+    """Hold the free layer of mask e, resting on its trap point with zero velocity: canonical
+    position -phi_s (one hop less if it rests on +phi_s), held, fresh, P updated."""
+    m = e > 0
+    up = _pick(s.theta, e) > 0
+    return eqx.tree_at(lambda x: (x.theta, x.k, x.held, x.fresh, x.P), s,
+                       (jnp.where(m, -sys.phi_s, s.theta), s.k - e * jnp.where(up, 1.0, 0.0),
+                        s.held | m, s.fresh | m, _catch_P(s.P, e)))
+
+
 def _catch_cluster(sys: System, st: PileState, v_catch, loop_kind: str) -> PileState:
     """After a catch, also catch every other free layer resting on its trap point with
     |theta'| <= v_catch (one after the other, each an inelastic projection whose energy counts
@@ -250,18 +260,14 @@ def _catch_cluster(sys: System, st: PileState, v_catch, loop_kind: str) -> PileS
     def body(carry):
         s, i = carry
         e = _argmin_mask(jnp.where(cluster(s), 0.0, 1.0))
-        m = e > 0
         w = _pick(s.omega, e)
         col = s.P @ e
         pnn = _safe(e @ col)
-        up = _pick(s.theta, e) > 0  # resting on +phi_s: canonical -phi_s with one hop less
-        s = eqx.tree_at(
-            lambda x: (x.theta, x.omega, x.k, x.held, x.fresh, x.P, x.dissipated, x.n_catches),
-            s, (jnp.where(m, -sys.phi_s, s.theta),
-                jnp.where(m, 0.0, s.omega - col * (w / pnn)),
-                s.k - e * jnp.where(up, 1.0, 0.0), s.held | m, s.fresh | m, _catch_P(s.P, e),
-                s.dissipated + 0.5 * w * w / pnn, s.n_catches + 1))
-        return s, i + 1
+        # inelastic projection onto theta'_n = 0 in the kinetic-energy metric, then hold
+        s = eqx.tree_at(lambda x: (x.omega, x.dissipated, x.n_catches), s,
+                        (jnp.where(e > 0, 0.0, s.omega - col * (w / pnn)),
+                         s.dissipated + 0.5 * w * w / pnn, s.n_catches + 1))
+        return _hold_at_kink(sys, s, e), i + 1
 
     st, _ = eqxi.while_loop(lambda c: jnp.any(cluster(c[0])) & (c[1] < sys.N), body,
                             (st, jnp.array(0)), max_steps=sys.N, kind=loop_kind)
@@ -301,14 +307,9 @@ def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
         release = jnp.max(v) > SLIP_MARGIN
         e_rel = _argmin_mask(-v)
         released = _release(sys, s, e_rel, _pick(s.react, e_rel) > sys.upper)
-        e_hold = _argmin_mask(-ww)
-        m = e_hold > 0
-        up = _pick(s.theta, e_hold) > 0  # resting on +phi_s: canonical -phi_s, one hop less
         # held again, and fresh: not released by slip detection before the next grid step
         # (else a force sitting on its bound would be released and re-held at one instant)
-        held = eqx.tree_at(lambda x: (x.theta, x.k, x.held, x.fresh, x.P), s,
-                           (jnp.where(m, -sys.phi_s, s.theta), s.k - e_hold * jnp.where(up, 1.0, 0.0),
-                            s.held | m, s.fresh | m, _catch_P(s.P, e_hold)))
+        held = _hold_at_kink(sys, s, _argmin_mask(-ww))
         s = jax.tree_util.tree_map(lambda x, y: jnp.where(release, x, y), released, held)
         return evaluate(s), i + 1
 
@@ -367,16 +368,16 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
         # Re-index, then look where the layer goes: if the force beyond the kink turns it back
         # within an excursion w^2 / (2 |theta''|) <= theta_catch (or it is slower than
         # v_catch), it oscillates about its trap with vanishing amplitude: catch it instead.
+        col = s.P @ e  # row/column n of the symmetric P
+        pnn = _safe(e @ col)
         th_hop = jnp.where(m, -b, th_e)
-        a = _pick(_acc(sys, s.P, th_hop, om_e), e)
+        a = col @ (sys.W * sys.force(th_hop, om_e))  # theta''_n after re-indexing
         small = (a * w < 0) & (w * w <= 2.0 * theta_catch * jnp.abs(a))
         caught = crossing & sys.trap & ((jnp.abs(w) <= v_catch) | small)
         hop = crossing & ~caught
         slip = ~crossing
         to_plus = s_plus
 
-        col = s.P @ e
-        pnn = _safe(e @ col)
         kn = sys.K @ e
         Pb = s.P @ kn
         schur = _safe(e @ kn - kn @ Pb)
