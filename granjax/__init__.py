@@ -8,7 +8,7 @@ Quick start::
     import granjax
     granjax.enable_x64()
     p = granjax.Params.from_degrees(N=20, phi=24.0)          # angles in degrees at the edge
-    res = granjax.drivers(p, granjax.RunSpec(t_transient=100, t_average=200))
+    res = granjax.simulate(p, granjax.RunSpec(t_transient=100, t_average=200))
     print(res["H_b"], res["H_b_err"], res["v_mean"])
 """
 

@@ -203,6 +203,16 @@ def _pick(x, e):
     return jnp.sum(jnp.where(e > 0, x, 0.0))
 
 
+def _while_if_needed(cond, body, init, max_steps: int, loop_kind: str):
+    """``while_loop(cond, body, init)``, entered only when ``cond(init)`` holds.
+
+    Most events leave nothing to settle and no neighbour to catch, and on XLA:CPU a while loop
+    costs far more than this one test (measured: unguarded, the settle loop made a flowing
+    N = 50 run ~1.4x slower at 24 deg)."""
+    loop = lambda c: eqxi.while_loop(cond, body, c, max_steps=max_steps, kind=loop_kind)
+    return lax.cond(cond(init), loop, lambda c: c, init)
+
+
 def _catch_P(P, e):
     """Add layer n (mask e) to the held set: P <- P - P e_n e_n^T P / P_nn, row/column n
     zeroed."""
@@ -269,9 +279,8 @@ def _catch_cluster(sys: System, st: PileState, v_catch, loop_kind: str) -> PileS
                          s.dissipated + 0.5 * w * w / pnn, s.n_catches + 1))
         return _hold_at_kink(sys, s, e), i + 1
 
-    st, _ = eqxi.while_loop(lambda c: jnp.any(cluster(c[0])) & (c[1] < sys.N), body,
-                            (st, jnp.array(0)), max_steps=sys.N, kind=loop_kind)
-    return st
+    return _while_if_needed(lambda c: jnp.any(cluster(c[0])) & (c[1] < sys.N), body,
+                            (st, jnp.array(0)), sys.N, loop_kind)[0]
 
 
 def _wrong_way(sys: System, s: PileState):
@@ -313,9 +322,7 @@ def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
         s = jax.tree_util.tree_map(lambda x, y: jnp.where(release, x, y), released, held)
         return evaluate(s), i + 1
 
-    st, _ = eqxi.while_loop(cond, body, (evaluate(st), jnp.array(0)), max_steps=2 * sys.N,
-                            kind=loop_kind)
-    return st
+    return _while_if_needed(cond, body, (evaluate(st), jnp.array(0)), 2 * sys.N, loop_kind)[0]
 
 
 # ---------------------------------------------------------------- one iteration
