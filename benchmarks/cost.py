@@ -1,23 +1,28 @@
 """Cost of the accurate ``stickslip`` integrator against the ``naive`` baseline.
 
+Both are timed through the library's own driver path, ``drivers._advance`` (chunks of
+``RunSpec.chunk`` steps with the energy and blow-up checks, and for stickslip the constrained
+inverse recomputed every ``drivers.REFRESH_CHUNKS`` chunks): the code ``simulate`` and
+``sweep`` run, overheads included.
+
 Protocol (per angle, one process, compilation excluded):
 
-1. A random start (``granjax.drivers.initial_state``, replica 0 of ``seed``) and a transient
-   of ``t_transient`` time units with ``stickslip`` (the library's driver pattern: chunks of
-   ``RunSpec.chunk`` steps, ``stickslip.refresh`` after each); its wall time and counters are
-   recorded.
-2. The SAME prepared state is advanced by ``t_time`` time units by ``stickslip.advance`` and by
-   ``naive.advance`` (for naive the held set is cleared, as ``initial_state`` does for that
-   method; the angles and velocities are identical). Each function is AOT-compiled (compile
-   time recorded), run once (warm-up), then timed ``reps`` times, the two methods alternating;
-   the minimum is the measurement (the median is recorded too).
+1. A random start (``drivers._start``, replica 0 of ``seed``) and a transient of
+   ``t_transient`` time units with ``stickslip``; its wall time and counters are recorded.
+2. The SAME prepared state is advanced by ``t_time`` time units by each method (for naive the
+   held set is cleared, as ``initial_state`` does for that method; the angles and velocities
+   are identical). Each function is AOT-compiled (compile time recorded), run once (warm-up),
+   then timed ``reps`` times, the methods alternating; the minimum is the measurement (the
+   median is recorded too).
 3. Reported: seconds of wall time per unit simulated time of each, the ratio stickslip/naive
    (the project's target: <= 2 at N = 50 in a flowing run), the sub-steps (``n_iter``) per grid
    step of stickslip, crossings, catches and slips per unit time, and the decomposition
    ratio = (sub-steps per step) x (cost of one sub-step / cost of one naive step).
-4. The same for a batch of ``batch`` replicas (independent seeds, ``fold_in(seed, r)``) under
-   ``jax.vmap`` over states: under vmap the while loop of stickslip runs until the slowest
-   replica is done and both branches of every event ``cond`` are evaluated.
+4. The same for a batch of ``batch`` replicas (independent seeds, ``fold_in(seed, r)``) laid
+   out as ``RunSpec.batching="auto"`` does (stickslip: ``lax.map``, one replica after the
+   other; naive: ``jax.vmap``), and stickslip under ``jax.vmap`` for comparison (there the
+   while loop runs until the slowest replica is done and every event branch is evaluated for
+   every replica at every sub-step).
 """
 
 from __future__ import annotations
@@ -31,9 +36,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from granjax import naive, stickslip
 from granjax.params import Params, RunSpec, dt_stability_limit
-from granjax.drivers import initial_state
+from granjax import drivers
 from granjax.system import make_system
 
 from .common import compile_and_warm, environment, fmt, log, time_compiled, write_outputs
@@ -44,9 +48,11 @@ QUICK = dict(N=10, phis=[24.0], dt=0.01, t_transient=2.0, t_time=1.0, reps=2, ba
 TARGET_RATIO = 2.0
 
 
-def _to_naive(st):
+def _to_naive(c):
     """The same state for the naive method: nothing held (naive ignores P)."""
-    return eqx.tree_at(lambda s: (s.held, s.P), st, (jnp.zeros_like(st.held), jnp.zeros_like(st.P)))
+    st = c.st
+    st = eqx.tree_at(lambda s: (s.held, s.P), st, (jnp.zeros_like(st.held), jnp.zeros_like(st.P)))
+    return eqx.tree_at(lambda x: x.st, c, st)
 
 
 def _catch_kw(run: RunSpec) -> dict:
@@ -54,24 +60,26 @@ def _catch_kw(run: RunSpec) -> dict:
     return {k: getattr(run, k) for k in ("theta_catch",) if hasattr(run, k)}
 
 
-def _make_fns(run: RunSpec, n_tr_chunks: int, n_time: int, batched: bool):
-    dt, v_catch, chunk = run.dt, run.v_catch, run.chunk
-    kw = _catch_kw(run)
+def _make_fns(params: Params, run: RunSpec, n_tr: int, n_time: int, batched: bool):
+    """The library's own driver path (``drivers._advance``: chunks of ``run.chunk`` steps,
+    energy and blow-up checks, P recomputed every ``drivers.REFRESH_CHUNKS`` chunks), laid out
+    over a batch as ``RunSpec.batching`` says: what ``simulate`` and ``sweep`` execute."""
+    run_nv = RunSpec(dt=run.dt, method="naive", chunk=run.chunk)
+    run_vm = RunSpec(dt=run.dt, v_catch=run.v_catch, theta_catch=run.theta_catch,
+                     chunk=run.chunk, batching="vmap")
 
-    def transient(sys, st):
-        def body(_, s):
-            s = stickslip.advance(sys, s, chunk, dt, v_catch, **kw)
-            return stickslip.refresh(sys, s)
-        return lax.fori_loop(0, n_tr_chunks, body, st)
+    def make(r: RunSpec, n: int, layout: str):
+        one = lambda p, c: drivers._advance(make_system(p, trap=True), c, n, r, "lax")
+        if batched:
+            return jax.jit(lambda c: drivers._over_batch(one, params, c, layout))
+        return jax.jit(lambda c: one(params, c))
 
-    def ss(sys, st):
-        return stickslip.advance(sys, st, n_time, dt, v_catch, **kw)
-
-    def nv(sys, st):
-        return naive.advance(sys, st, n_time, dt)
-
-    wrap = (lambda f: jax.jit(jax.vmap(f, in_axes=(None, 0)))) if batched else jax.jit
-    return wrap(transient), wrap(ss), wrap(nv)
+    fns = dict(transient=make(run, n_tr, run.batch_layout),
+               stickslip=make(run, n_time, run.batch_layout),
+               naive=make(run_nv, n_time, run_nv.batch_layout))
+    if batched and run.batch_layout != "vmap":
+        fns["stickslip_vmap"] = make(run_vm, n_time, "vmap")
+    return fns
 
 
 def _delta(a, b, name):
@@ -83,9 +91,10 @@ def _surface_velocity(sys, st0, st1, T):
     return np.cumsum(dx, axis=-1)[..., -1] / T
 
 
-def _check(st, what):
+def _check(c, what):
+    st = c.st
     bad = ~np.all(np.isfinite(np.asarray(st.theta))) or ~np.all(np.isfinite(np.asarray(st.omega)))
-    if bad or np.any(np.asarray(st.stalled) > 0):
+    if bad or np.any(np.asarray(c.bad)) or np.any(np.asarray(st.stalled) > 0):
         raise RuntimeError(f"{what}: the state is non-finite or the run stalled")
 
 
@@ -99,42 +108,47 @@ def measure(phi_deg: float, cfg: dict, batched: bool) -> dict:
     cfg["catch_kw_used"] = _catch_kw(run)
     run.check_stable(params)
     sys = make_system(params, trap=True)
-    n_tr_chunks = max(1, run.n_steps(cfg["t_transient"]) // run.chunk)
+    n_tr = max(1, run.n_steps(cfg["t_transient"]) // run.chunk) * run.chunk
     n_time = run.n_steps(cfg["t_time"])
-    T_tr, T = n_tr_chunks * run.chunk * dt, n_time * dt
+    T_tr, T = n_tr * dt, n_time * dt
     B = cfg["batch"] if batched else 1
     base = jax.random.PRNGKey(cfg["seed"])
+    start = lambda k: drivers._start(sys, k, run, "lax")
     if batched:
         keys = jnp.stack([jax.random.fold_in(base, r) for r in range(B)])
-        st0 = jax.vmap(lambda k: initial_state(sys, k, run))(keys)
+        c0 = jax.vmap(start)(keys)
     else:
-        st0 = initial_state(sys, jax.random.fold_in(base, 0), run)
-    f_tr, f_ss, f_nv = _make_fns(run, n_tr_chunks, n_time, batched)
+        c0 = start(jax.random.fold_in(base, 0))
+    fns = _make_fns(params, run, n_tr, n_time, batched)
 
     # -- transient (stickslip), recorded
-    t0 = time.perf_counter()
-    c_tr, st, comp_tr, wall_tr = compile_and_warm(f_tr, (sys, st0))
-    _check(st, f"transient at phi = {phi_deg}")
+    _, c, comp_tr, wall_tr = compile_and_warm(fns["transient"], (c0,))
+    st0, st = c0.st, c.st
+    _check(c, f"transient at phi = {phi_deg}")
     transient = dict(
         t=T_tr, wall_s=wall_tr, compile_s=comp_tr,
-        sub_steps_per_step=float(np.mean(_delta(st0, st, "n_iter"))) / (n_tr_chunks * run.chunk),
+        sub_steps_per_step=float(np.mean(_delta(st0, st, "n_iter"))) / n_tr,
         crossings_per_t=float(np.mean(_delta(st0, st, "n_hops"))) / T_tr,
         catches_per_t=float(np.mean(_delta(st0, st, "n_catches"))) / T_tr,
         held_at_end=np.asarray(st.held).sum(-1),
     )
     log(f"  transient {T_tr:g} t.u. (B = {B}): {wall_tr:.2f} s (+{comp_tr:.2f} s compile), "
         f"held at end {transient['held_at_end']}")
-    st_nv = _to_naive(st)
+    c_nv = _to_naive(c)
 
-    # -- timed advances of the same state
-    c_ss, out_ss, comp_ss, warm_ss = compile_and_warm(f_ss, (sys, st))
-    c_nv, out_nv, comp_nv, warm_nv = compile_and_warm(f_nv, (sys, st_nv))
-    _check(out_ss, f"stickslip at phi = {phi_deg}")
-    t_ss, t_nv = [], []
+    # -- timed advances of the same state, the methods alternating
+    inputs = dict(stickslip=c, naive=c_nv, stickslip_vmap=c)
+    compiled, outs, comps, warms, times = {}, {}, {}, {}, {}
+    for k in [k for k in fns if k != "transient"]:
+        compiled[k], outs[k], comps[k], warms[k] = compile_and_warm(fns[k], (inputs[k],))
+        times[k] = []
+    _check(outs["stickslip"], f"stickslip at phi = {phi_deg}")
     for _ in range(reps):
-        t_ss += time_compiled(c_ss, (sys, st), 1)
-        t_nv += time_compiled(c_nv, (sys, st_nv), 1)
+        for k in compiled:
+            times[k] += time_compiled(compiled[k], (inputs[k],), 1)
+    t_ss, t_nv = times["stickslip"], times["naive"]
     ss_s, nv_s = min(t_ss), min(t_nv)
+    out_ss, out_nv, st_nv = outs["stickslip"].st, outs["naive"].st, c_nv.st
 
     iters = _delta(st, out_ss, "n_iter")  # (B,) or ()
     sub_per_step = iters / n_time
@@ -145,10 +159,10 @@ def measure(phi_deg: float, cfg: dict, batched: bool) -> dict:
         dt_stability_limit=dt_stability_limit(params, run.omega0),
         transient=transient,
         stickslip=dict(times_s=t_ss, min_s=ss_s, median_s=statistics.median(t_ss),
-                       compile_s=comp_ss, warmup_s=warm_ss, s_per_t=ss_s / T,
+                       compile_s=comps["stickslip"], warmup_s=warms["stickslip"], s_per_t=ss_s / T,
                        s_per_t_per_replica=ss_s / T / B),
         naive=dict(times_s=t_nv, min_s=nv_s, median_s=statistics.median(t_nv),
-                   compile_s=comp_nv, warmup_s=warm_nv, s_per_t=nv_s / T,
+                   compile_s=comps["naive"], warmup_s=warms["naive"], s_per_t=nv_s / T,
                    s_per_t_per_replica=nv_s / T / B,
                    crossings_per_t=float(np.mean(_delta(st_nv, out_nv, "n_hops"))) / T),
         ratio=ss_s / nv_s,
@@ -165,12 +179,18 @@ def measure(phi_deg: float, cfg: dict, batched: bool) -> dict:
         max_omega_dt=float(np.max(np.abs(np.asarray(out_ss.omega)))) * dt,
     )
     # ratio = (loop iterations per step) x (cost of one iteration / cost of one naive step)
-    res["us_per_sub_step"] = 1e6 * ss_s / loop_iters
+    res["us_per_sub_step"] = 1e6 * ss_s / (loop_iters if run.batch_layout == "vmap" or not batched
+                                          else float(np.sum(iters)))
     res["us_per_naive_step"] = 1e6 * nv_s / n_time
     res["sub_step_cost_over_naive_step"] = res["us_per_sub_step"] / res["us_per_naive_step"]
     if batched:
         res["vmap_efficiency_stickslip"] = None  # filled in by run() from the single runs
         res["vmap_efficiency_naive"] = None
+        res["layout"] = dict(stickslip=run.batch_layout, naive=RunSpec(method="naive").batch_layout)
+        if "stickslip_vmap" in times:
+            tv = times["stickslip_vmap"]
+            res["stickslip_vmap"] = dict(times_s=tv, min_s=min(tv), compile_s=comps["stickslip_vmap"],
+                                         s_per_t=min(tv) / T, ratio_to_naive=min(tv) / nv_s)
     log(f"  {'batch' if batched else 'single'} phi = {phi_deg:g}: stickslip {ss_s / T:.4g} s/t.u., "
         f"naive {nv_s / T:.4g} s/t.u., ratio {ss_s / nv_s:.2f}, sub-steps/step "
         f"{res['sub_steps_per_step']:.2f} (times ss {[round(x, 3) for x in t_ss]}, "
@@ -243,19 +263,27 @@ def _markdown(cfg, single, batch, quick, partial=False) -> str:
                  f"{r['naive']['crossings_per_t']:.1f} |")
     if batch:
         B = batch[0]["batch"]
-        L += ["", f"## vmapped batch of {B} replicas (`jax.vmap` over states)", "",
-              "Times are for the whole batch; per replica = divided by B. vmap efficiency = batch "
-              "time / (B x single-run time): below 1, the batch is cheaper per replica than single runs.", "",
+        lay = batch[0].get("layout", {})
+        L += ["", f"## Batch of {B} replicas (stickslip laid out by `{lay.get('stickslip', 'vmap')}`, "
+              f"naive by `{lay.get('naive', 'vmap')}`: `RunSpec.batching = \"auto\"`)", "",
+              "Times are for the whole batch; per replica = divided by B. Batch efficiency = batch "
+              "time / (B x single-run time): below 1, the batch is cheaper per replica than single runs. "
+              "The last two columns: stickslip forced under `jax.vmap` (`batching = \"vmap\"`).", "",
               "| phi (deg) | stickslip s/t.u. (batch) | naive s/t.u. (batch) | ratio (min) | target <= 2 met | "
               "stickslip s/t.u. per replica | naive s/t.u. per replica | sub-steps / step (mean) | "
-              "sub-steps / step (max replica) | vmap efficiency stickslip | vmap efficiency naive |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+              "sub-steps / step (max replica) | batch efficiency stickslip | batch efficiency naive | "
+              "stickslip under vmap s/t.u. (batch) | its ratio to naive |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for r in batch:
+            vm = r.get("stickslip_vmap")
+            vm_s = fmt(vm["s_per_t"], ".4g") if vm else "-"
+            vm_r = f"{vm['ratio_to_naive']:.2f}" if vm else "-"
             L.append(f"| {r['phi']:g} | {r['stickslip']['s_per_t']:.4g} | {r['naive']['s_per_t']:.4g} | "
                      f"**{r['ratio']:.2f}** | {'yes' if r['target_met'] else 'NO'} | "
                      f"{r['stickslip']['s_per_t_per_replica']:.4g} | {r['naive']['s_per_t_per_replica']:.4g} | "
                      f"{r['sub_steps_per_step']:.3f} | {r['sub_steps_per_step_max']:.3f} | "
-                     f"{r['vmap_efficiency_stickslip']:.2f} | {r['vmap_efficiency_naive']:.2f} |")
+                     f"{r['vmap_efficiency_stickslip']:.2f} | {r['vmap_efficiency_naive']:.2f} | "
+                     f"{vm_s} | {vm_r} |")
     L += ["", "Raw numbers (every repetition, compile and warm-up times, transient counters): "
           f"`{'cost_quick' if quick else 'cost'}.json`.", ""]
     return "\n".join(L)

@@ -24,6 +24,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+from jax import lax
 import numpy as np
 
 from . import model, naive, stickslip
@@ -82,13 +83,20 @@ class _Carry(eqx.Module):
     bad: jax.Array  # non-finite, or |theta'| dt > phi_s (the step no longer resolves a cell)
 
 
-def _advance_chunk(sys: System, c: _Carry, n, run: RunSpec, loop_kind: str) -> _Carry:
+REFRESH_CHUNKS = 10
+"""stickslip: chunks between recomputations of the constrained inverse P from scratch. Its
+rank-one updates drift by ~1e-12 (relative) over 300 time units at N = 50 (measured), and a
+recomputation costs about as much as 15 steps."""
+
+
+def _advance_chunk(sys: System, c: _Carry, n, run: RunSpec, loop_kind: str,
+                   refresh=True) -> _Carry:
     if run.method == "naive":
         st = naive.advance(sys, c.st, n, run.dt)
     else:
         st = stickslip.advance(sys, c.st, n, run.dt, run.v_catch, loop_kind,
                                theta_catch=run.theta_catch)
-        st = stickslip.refresh(sys, st, loop_kind)
+        st = lax.cond(refresh, lambda s: stickslip.refresh(sys, s, loop_kind), lambda s: s, st)
     e = sys.energy(st.theta, st.omega, st.k)
     finite = jnp.all(jnp.isfinite(st.theta)) & jnp.all(jnp.isfinite(st.omega)) & jnp.isfinite(e)
     too_fast = jnp.max(jnp.abs(st.omega)) * run.dt > sys.phi_s
@@ -101,7 +109,8 @@ def _advance(sys: System, c: _Carry, n_steps, run: RunSpec, loop_kind: str) -> _
     n_steps may be traced (one compilation for every length) or a Python int (scan: reverse-
     mode differentiable with loop_kind='checkpointed')."""
     full, rem = n_steps // run.chunk, n_steps % run.chunk
-    c = jax.lax.fori_loop(0, full, lambda i, cc: _advance_chunk(sys, cc, run.chunk, run, loop_kind), c)
+    c = lax.fori_loop(0, full, lambda i, cc: _advance_chunk(
+        sys, cc, run.chunk, run, loop_kind, refresh=(i + 1) % REFRESH_CHUNKS == 0), c)
     if isinstance(rem, int) and rem == 0:
         return c
     return _advance_chunk(sys, c, rem, run, loop_kind)
@@ -247,18 +256,28 @@ def _axes(params: Params):
 def _split_run(run: RunSpec):
     """(what fixes the compiled code, what is a traced value): changing the seed, a duration,
     dt, v_catch or omega0 does not recompile."""
-    static = (run.start, run.method, run.model, run.chunk)
+    static = (run.start, run.method, run.model, run.chunk, run.batching)
     dyn = tuple(jnp.asarray(x, _dtype()) for x in (run.dt, run.v_catch, run.omega0,
                                                     run.theta_catch))
     return static, dyn
 
 
 def _traced_run(static, dyn) -> RunSpec:
-    start, method, model_, chunk = static
+    start, method, model_, chunk, batching = static
     dt, v_catch, omega0, theta_catch = dyn
     return RunSpec(dt=dt, v_catch=v_catch, omega0=omega0, theta_catch=theta_catch,
                    start=start, method=method,
-                   model=model_, chunk=chunk)
+                   model=model_, chunk=chunk, batching=batching)
+
+
+def _over_batch(fn, params: Params, xs, layout: str):
+    """fn(p, x) for every run of the batch: the leaves of ``params`` with a leading axis and
+    of ``xs`` are the batch; scalar leaves are shared. ``layout`` "vmap" or "map" (see
+    ``RunSpec.batching``)."""
+    if layout == "vmap":
+        return jax.vmap(fn, in_axes=(_axes(params), 0))(params, xs)
+    batched, shared = eqx.partition(params, lambda x: jnp.ndim(x) > 0)
+    return lax.map(lambda a: fn(eqx.combine(a[0], shared), a[1]), (batched, xs))
 
 
 @eqx.filter_jit
@@ -278,7 +297,7 @@ def _advance_batch(params: Params, carry: _Carry, n_steps, static, dyn):
     def one(p, c):
         sys = make_system(p, trap=run.model == "trap", dtype=_dtype())
         return _advance(sys, c, n_steps, run, "lax")
-    return jax.vmap(one, in_axes=(_axes(params), 0))(params, carry)
+    return _over_batch(one, params, carry, run.batch_layout)
 
 
 @eqx.filter_jit

@@ -172,6 +172,12 @@ class RunSpec(eqx.Module):
             removed counts as dissipated). The chain can still push it out (a slip).
         batches: number of batch means over the averaging window (error bars of one run).
         chunk: grid steps per chunk (energy check, P refresh, blow-up check).
+        batching: how a batch of runs (angles x parameters x replicas) is laid out:
+            ``"vmap"`` (one vectorised program: every event branch runs for every run at every
+            sub-step), ``"map"`` (``lax.map``: the runs one after the other in one compiled
+            loop, each taking only the branches it needs) or ``"auto"`` (default: ``"map"``
+            for stickslip, ``"vmap"`` for naive; chosen by ``python -m benchmarks cost``).
+            The numbers do not depend on it beyond rounding.
     """
 
     dt: float = 0.01
@@ -187,6 +193,7 @@ class RunSpec(eqx.Module):
     theta_catch: float = 1e-3
     batches: int = 10
     chunk: int = 100
+    batching: str = "auto"
 
     def __check_init__(self):
         validate_finite("dt", self.dt, 0.0, None, lo_open=True)
@@ -199,6 +206,8 @@ class RunSpec(eqx.Module):
             raise ValueError(f"start = {self.start!r} must be one of 'random', 'rest'")
         if self.method not in ("stickslip", "naive"):
             raise ValueError(f"method = {self.method!r} must be one of 'stickslip', 'naive'")
+        if self.batching not in ("auto", "vmap", "map"):
+            raise ValueError(f"batching = {self.batching!r} must be one of 'auto', 'vmap', 'map'")
         if self.model not in ("trap", "averaged"):
             raise ValueError(f"model = {self.model!r} must be one of 'trap', 'averaged'")
         for name in ("replicas", "batches", "chunk"):
@@ -208,6 +217,13 @@ class RunSpec(eqx.Module):
         if (not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool)
                 or not 0 <= self.seed < 2**32):
             raise ValueError(f"seed = {self.seed!r} must be an integer in [0, 2^32)")
+
+    @property
+    def batch_layout(self) -> str:
+        """``batching`` with ``"auto"`` resolved: ``"map"`` or ``"vmap"``."""
+        if self.batching != "auto":
+            return self.batching
+        return "map" if self.method == "stickslip" else "vmap"
 
     def n_steps(self, duration: float) -> int:
         """Number of dt steps in ``duration`` (rounded to the nearest whole step)."""

@@ -48,7 +48,7 @@ from . import model
 from .rk4 import rk4_step
 from .system import PileState, System, constrained_inverse
 
-__all__ = ["init_state", "advance", "refresh", "SLIP_MARGIN", "MAX_ITER_PER_STEP"]
+__all__ = ["init_state", "advance", "refresh", "settle", "SLIP_MARGIN", "MAX_ITER_PER_STEP"]
 
 SLIP_MARGIN = 1e-12
 """A held layer is released by the complementarity check when its force is outside the trap
@@ -62,8 +62,9 @@ THETA_CATCH = 1e-3
 """Default excursion (rad) below which an oscillation about a trap counts as vanished."""
 
 MAX_ITER_PER_STEP = 64
-"""Average sub-steps (events + 1) allowed per grid step over a chunk before a run is flagged
-as stalled (reported, never silently skipped)."""
+"""Sub-steps (events + 1) allowed per grid step, on average over one call of ``advance`` (a
+chunk): an event beyond that budget stops the run and flags it as stalled (reported, never
+silently skipped)."""
 
 _N_SAMPLES = 8
 _N_BISECT = 6
@@ -328,7 +329,7 @@ def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
 # ---------------------------------------------------------------- one iteration
 
 def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
-             theta_catch) -> PileState:
+             theta_catch, target, cap) -> PileState:
     t_target = (st.step + 1).astype(st.t.dtype) * dt
     h = t_target - st.t
     P = st.P
@@ -411,7 +412,15 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
              s.n_slips + slip.astype(s.n_hops.dtype)))
         new = lax.cond(caught, lambda x: _catch_cluster(sys, x, v_catch, loop_kind),
                        lambda x: x, new)
-        return _settle(sys, new, loop_kind)
+        new = _settle(sys, new, loop_kind)
+        # Only an event can stall time. A stalled run ends here: step jumps to the target so
+        # the loop stops (t stays where it stalled) and ``stalled`` flags it. Checked in this
+        # branch rather than in the loop's condition: there, on XLA:CPU, it made every
+        # sub-step ~1.4x dearer (measured).
+        over = new.n_iter >= cap
+        return eqx.tree_at(lambda x: (x.step, x.stalled), new,
+                           (jnp.where(over, target, new.step),
+                            new.stalled + over.astype(new.stalled.dtype)))
 
     def first_event(_):
         # a sample outside the cell, or a force outside the bounds at the end, implies an
@@ -424,6 +433,12 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
 
 
 # ---------------------------------------------------------------- public
+
+def settle(sys: System, st: PileState, loop_kind: str = "lax") -> PileState:
+    """Recompute theta'' and the held forces and settle the held set under ``sys`` (e.g. after
+    the angle, hence the trap bounds, changed; P does not depend on the angle)."""
+    return _settle(sys, st, loop_kind)
+
 
 def refresh(sys: System, st: PileState, loop_kind: str = "lax") -> PileState:
     """Recompute P from scratch (bounds the drift of the rank-one updates) and settle."""
@@ -462,11 +477,12 @@ def advance(sys: System, st: PileState, n_steps: int, dt, v_catch=1e-3, loop_kin
     cap = st.n_iter + n_steps * MAX_ITER_PER_STEP
 
     def cond(s):
-        return (s.step < target) & (s.n_iter < cap)
+        return s.step < target
 
     def body(s):
-        return _iterate(sys, s, dt, v_catch, loop_kind, theta_catch)
+        return _iterate(sys, s, dt, v_catch, loop_kind, theta_catch, target, cap)
 
-    max_steps = n_steps * MAX_ITER_PER_STEP if isinstance(n_steps, int) else None
+    # past the cap only steps without an event can follow: at most n_steps more iterations
+    max_steps = n_steps * (MAX_ITER_PER_STEP + 1) if isinstance(n_steps, int) else None
     st = eqxi.while_loop(cond, body, st, max_steps=max_steps, kind=loop_kind)
     return eqx.tree_at(lambda s: s.stalled, st, st.stalled + (st.step < target).astype(jnp.int32))

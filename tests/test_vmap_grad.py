@@ -13,9 +13,10 @@ from granjax.drivers import run_pile, simulate, sweep
 SHORT = RunSpec(dt=0.01, t_transient=0.0, t_average=5.0, batches=1, chunk=50)
 
 
+@pytest.mark.parametrize("batching", ["vmap", "map"])
 @pytest.mark.parametrize("method", ["stickslip", "naive"])
-def test_vmapped_sweep_equals_one_at_a_time(method):
-    run = eqx_replace(SHORT, method=method)
+def test_vmapped_sweep_equals_one_at_a_time(method, batching):
+    run = eqx_replace(SHORT, method=method, batching=batching)
     phis = [18.0, 24.0, 30.0]
     batch, _, _ = sweep(Params.from_degrees(N=6), phis, run)
     for phi, rb in zip(phis, batch):
