@@ -2,7 +2,7 @@
 
 Both are timed through the library's own driver path, ``drivers._advance`` (chunks of
 ``RunSpec.chunk`` steps with the energy and blow-up checks, and for stickslip the constrained
-inverse recomputed every ``drivers.REFRESH_CHUNKS`` chunks): the code ``simulate`` and
+inverse recomputed after each chunk): the code ``simulate`` and
 ``sweep`` run, overheads included.
 
 Protocol (per angle, one process, compilation excluded):
@@ -62,7 +62,7 @@ def _catch_kw(run: RunSpec) -> dict:
 
 def _make_fns(params: Params, run: RunSpec, n_tr: int, n_time: int, batched: bool):
     """The library's own driver path (``drivers._advance``: chunks of ``run.chunk`` steps,
-    energy and blow-up checks, P recomputed every ``drivers.REFRESH_CHUNKS`` chunks), laid out
+    energy and blow-up checks, P recomputed after each chunk), laid out
     over a batch as ``RunSpec.batching`` says: what ``simulate`` and ``sweep`` execute."""
     run_nv = RunSpec(dt=run.dt, method="naive", chunk=run.chunk)
     run_vm = RunSpec(dt=run.dt, v_catch=run.v_catch, theta_catch=run.theta_catch,

@@ -83,20 +83,13 @@ class _Carry(eqx.Module):
     bad: jax.Array  # non-finite, or |theta'| dt > phi_s (the step no longer resolves a cell)
 
 
-REFRESH_CHUNKS = 10
-"""stickslip: chunks between recomputations of the constrained inverse P from scratch. Its
-rank-one updates drift by ~1e-12 (relative) over 300 time units at N = 50 (measured), and a
-recomputation costs about as much as 15 steps."""
-
-
-def _advance_chunk(sys: System, c: _Carry, n, run: RunSpec, loop_kind: str,
-                   refresh=True) -> _Carry:
+def _advance_chunk(sys: System, c: _Carry, n, run: RunSpec, loop_kind: str) -> _Carry:
     if run.method == "naive":
         st = naive.advance(sys, c.st, n, run.dt)
     else:
         st = stickslip.advance(sys, c.st, n, run.dt, run.v_catch, loop_kind,
                                theta_catch=run.theta_catch)
-        st = lax.cond(refresh, lambda s: stickslip.refresh(sys, s, loop_kind), lambda s: s, st)
+        st = stickslip.refresh(sys, st, loop_kind)
     e = sys.energy(st.theta, st.omega, st.k)
     finite = jnp.all(jnp.isfinite(st.theta)) & jnp.all(jnp.isfinite(st.omega)) & jnp.isfinite(e)
     too_fast = jnp.max(jnp.abs(st.omega)) * run.dt > sys.phi_s
@@ -109,8 +102,7 @@ def _advance(sys: System, c: _Carry, n_steps, run: RunSpec, loop_kind: str) -> _
     n_steps may be traced (one compilation for every length) or a Python int (scan: reverse-
     mode differentiable with loop_kind='checkpointed')."""
     full, rem = n_steps // run.chunk, n_steps % run.chunk
-    c = lax.fori_loop(0, full, lambda i, cc: _advance_chunk(
-        sys, cc, run.chunk, run, loop_kind, refresh=(i + 1) % REFRESH_CHUNKS == 0), c)
+    c = lax.fori_loop(0, full, lambda i, cc: _advance_chunk(sys, cc, run.chunk, run, loop_kind), c)
     if isinstance(rem, int) and rem == 0:
         return c
     return _advance_chunk(sys, c, rem, run, loop_kind)
