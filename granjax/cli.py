@@ -1,4 +1,5 @@
-"""Command-line interface: ``granjax simulate`` and ``granjax sweep``.
+"""Command-line interface: ``granjax simulate``, ``granjax sweep``, ``granjax reproduce`` and
+``granjax plot``.
 
 Angles are in degrees, times in (d/g)^1/2, velocities in (g d)^1/2. Defaults are the paper's
 reference case (``granjax.params.REFERENCE``) and ``RunSpec``'s defaults. The CLI runs in
@@ -161,7 +162,8 @@ def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The ``granjax`` argument parser (subcommands ``simulate`` and ``sweep``)."""
+    """The ``granjax`` argument parser (subcommands ``simulate``, ``sweep``, ``reproduce``,
+    ``plot``)."""
     parser = _Parser(
         prog=PROG,
         description="Simulate the layered granular pile of Andreotti & Douady "
@@ -185,6 +187,42 @@ def build_parser() -> argparse.ArgumentParser:
                          "on the grid)")
     _add_common(pw, with_phi=False)
     pw.set_defaults(handler=_cmd_sweep)
+
+    pr = sub.add_parser(
+        "reproduce", help="reproduce the paper's figures (PNG + data + JSON beside each)",
+        description="Run the stages the chosen figures need and write DIR/FIG/FIG.png with "
+                    "data.npz, data.csv and meta.json beside it, DIR/comparison.md (the paper's "
+                    "numbers beside ours) and DIR/summary.json. Ramps change phi at "
+                    "+-1e-5 rad per time unit (the paper's rate; --quick: faster).")
+    pr.add_argument("--out", default=None, metavar="DIR",
+                    help="output directory (required unless --estimate)")
+    pr.add_argument("--quick", action="store_true",
+                    help="small N where possible, short averages, coarse angle steps, fast ramps "
+                         "(a smoke test of the pipeline: minutes, not the paper's statistics)")
+    pr.add_argument("--only", metavar="FIG,...", default=None,
+                    help="comma-separated figures: fig3 ... fig11, hysteresis, metastable "
+                         "(default: all)")
+    pr.add_argument("--dt", type=float, default=0.01,
+                    help="fixed step, > 0 and below the RK4 stability limit (default %(default)s)")
+    pr.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
+    pr.add_argument("--resume", action="store_true",
+                    help="continue interrupted ramps from DIR/.state (same numbers as an "
+                         "uninterrupted run)")
+    pr.add_argument("--estimate", action="store_true",
+                    help="print the stages, their pile time units and an estimated wall time; "
+                         "run nothing")
+    pr.add_argument("--progress", action=argparse.BooleanOptionalAction, default=True,
+                    help="progress bars on stderr (default: on)")
+    pr.add_argument("--json", action="store_true",
+                    help="write the summary (or the estimate) as one JSON object on stdout")
+    pr.set_defaults(handler=_cmd_reproduce)
+
+    pp = sub.add_parser("plot", help="redraw a reproduced figure from its data (no simulation)",
+                        description="Redraw DIR/FIG/FIG.png from DIR/FIG/data.npz and meta.json.")
+    pp.add_argument("paths", nargs="+", metavar="DIR/FIG", help="figure directories")
+    pp.add_argument("--output", metavar="PNG", default=None,
+                    help="write the picture here instead of DIR/FIG/FIG.png (one path only)")
+    pp.set_defaults(handler=_cmd_plot)
     return parser
 
 
@@ -400,6 +438,51 @@ def _cmd_sweep(args, out) -> None:
         _dump(obj, out)
     else:
         _table_sweep(_clean(obj), out)
+
+
+def _cmd_reproduce(args, out) -> None:
+    from . import reproduce as R
+    from .params import RunSpec
+
+    figs = R.parse_only(args.only)
+    RunSpec(dt=args.dt, seed=args.seed)  # validation (exit 2 naming --dt / --seed)
+    if not args.out and not args.estimate:
+        raise CLIError("out = (none): an output directory is required (--out DIR)")
+    cmd = "granjax reproduce" + (" --quick" if args.quick else "") + \
+        (f" --only {','.join(figs)}" if args.only else "") + \
+        (f" --dt {args.dt:g}" if args.dt != 0.01 else "") + \
+        (f" --seed {args.seed}" if args.seed else "") + f" --out {args.out}"
+    if args.estimate:
+        cfg = R.config(args.quick, dt=args.dt, seed=args.seed)
+        rows = R.estimate(cfg, figs)
+        total = sum(r["estimate_s"] for r in rows) + R.COMPILE_S * len(rows)
+        if args.json:
+            _dump({"mode": cfg["mode"], "stages": rows, "estimate_s": total}, out)
+        else:
+            for r in rows:
+                out.write(f"{r['stage']:<14} {r['pile_time_units']:>12.0f} pile time units  "
+                          f"~{r['estimate_s']:>9.0f} s   {r['description']}\n")
+            out.write(f"total ~{total:.0f} s ({total / 3600:.2f} h) in {cfg['mode']} mode, "
+                      f"from the cost table in granjax.reproduce (2-core box)\n")
+        return
+    with _precision(False):
+        summary = R.run(args.out, quick=args.quick, only=figs, dt=args.dt, seed=args.seed,
+                        progress=args.progress, resume=args.resume, cmd=cmd)
+    if args.json:
+        _dump(summary, out)
+    else:
+        out.write(f"wrote {len(summary['figures'])} figures under {args.out} in "
+                  f"{summary['wall_s']:.1f} s; comparison: {Path(args.out) / 'comparison.md'}\n")
+
+
+def _cmd_plot(args, out) -> None:
+    from . import reproduce as R
+
+    if args.output and len(args.paths) > 1:
+        raise CLIError("output = one PNG path, but several figures were given (--output)")
+    for p in args.paths:
+        png = R.redraw(p, args.output)
+        out.write(f"{png}\n")
 
 
 # ------------------------------------------------------------------------ entry point

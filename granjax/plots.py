@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["plot_profile", "plot_sweep"]
+__all__ = ["plot_profile", "plot_sweep", "draw_figure", "FIGURE_DRAWERS"]
 
 
 def plot_profile(result, ax=None, label=None):
@@ -39,3 +39,310 @@ def plot_sweep(results, keys=("H_b", "H_s"), ax=None):
     ax.set_ylabel(", ".join(keys))
     ax.legend()
     return ax
+
+
+# ------------------------------------------------------------------------ the paper's figures
+# Drawn from the data that ``granjax reproduce`` writes beside each picture (DIR/figX/data.npz
+# and meta.json), so that ``granjax plot DIR/figX`` redraws without simulating. These use the
+# object-oriented API (matplotlib.figure.Figure + the Agg canvas): no pyplot state, no display.
+
+FIGURE_DRAWERS = {}
+
+
+def _drawer(name):
+    def deco(f):
+        FIGURE_DRAWERS[name] = f
+        return f
+    return deco
+
+
+def _new(ncols=1, nrows=1, size=(6.4, 4.8), **kw):
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size, layout="constrained")
+    axes = fig.subplots(nrows, ncols, squeeze=False, **kw)
+    return fig, axes
+
+
+def _mode_note(meta):
+    m = meta.get("mode", "?")
+    sha = (meta.get("git") or {}).get("commit") or "?"
+    return f"granjax {m} mode, stick-slip, dt = {meta.get('dt')}, git {str(sha)[:8]}"
+
+
+def _finish(fig, meta, title=None):
+    fig.suptitle(title or meta.get("title", ""), fontsize=9)
+    fig.text(0.005, 0.002, _mode_note(meta), fontsize=6, color="0.4", ha="left", va="bottom")
+    return fig
+
+
+def _err(e):
+    e = np.asarray(e, float)
+    return np.where(np.isfinite(e), e, 0.0)
+
+
+def draw_figure(name: str, arrays: dict, meta: dict, path) -> None:
+    """Draw figure ``name`` from its data arrays and meta (as written by granjax.reproduce)
+    and save it as a PNG at ``path``."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    if name not in FIGURE_DRAWERS:
+        raise ValueError(f"figure = {name!r} has no drawer; known: {', '.join(FIGURE_DRAWERS)}")
+    fig = FIGURE_DRAWERS[name](arrays, meta)
+    FigureCanvasAgg(fig)
+    fig.savefig(str(path), dpi=110)
+
+
+@_drawer("fig3")
+def _fig3(a, meta):
+    from matplotlib.patches import Circle
+
+    fig, ax = _new(2, 1, size=(8.5, 7.5), width_ratios=[1.3, 1])
+    axp, axv = ax[0]
+    theta, held = np.asarray(a["theta"], float), np.asarray(a["held"], bool)
+    phi_s = np.radians(float(a["phi_s_deg"]))
+    N = theta.size
+    # one chain in the frame of the incline: grain n sits on grain n-1, the centres 1 apart
+    # along the line at angle theta_n from the normal (downhill = +x)
+    x = np.concatenate([[0.0], np.cumsum(-np.sin(theta))])
+    y = np.concatenate([[0.0], np.cumsum(np.cos(theta))])
+    gap = 2 * np.sin(phi_s)
+    width = 6.0
+    K = int(np.ceil(width / gap)) + 1
+    for n in range(N + 1):
+        x0 = (x[n] + width / 2) % gap - width / 2  # the chain's grain, wrapped into the view
+        for j in range(-K, K + 1):
+            xc = x0 + j * gap
+            if abs(xc) > width / 2 + 0.5:
+                continue
+            chain = j == 0
+            if n == 0:
+                fc = "0.55"
+            else:
+                fc = ("tab:blue" if held[n - 1] else "tab:red") if chain else \
+                    ("#c6dbef" if held[n - 1] else "#fcbba1")
+            axp.add_patch(Circle((xc, y[n]), 0.5, fc=fc, ec="0.2", lw=0.3))
+    axp.set_xlim(-width / 2 - 0.6, width / 2 + 0.6)
+    axp.set_ylim(-0.7, y[-1] + 0.7)
+    axp.set_aspect("equal")
+    axp.set_xlabel("position along the incline (downhill ->) [d], periodic")
+    axp.set_ylabel("height above the fixed bottom layer [d]")
+    from matplotlib.patches import Patch
+    axp.legend(handles=[Patch(fc="tab:red", label="moving (free) layer"),
+                        Patch(fc="tab:blue", label="trapped (held) layer"),
+                        Patch(fc="0.55", label="fixed rough bottom")], loc="upper center",
+               bbox_to_anchor=(0.5, -0.06), fontsize=7, ncol=2)
+    axp.set_title(f"one chain (dark) at phi = {float(a['phi_deg']):g} deg, final state", fontsize=8)
+    v, e = np.asarray(a["v"]), _err(a["v_err"])
+    n = np.arange(1, v.size + 1)
+    axv.errorbar(v, n, xerr=e, fmt="o-", ms=2.5, lw=1, label="mean velocity profile")
+    blk = np.asarray(a["moving_block"], float)
+    axv.axhline(N + 0.5 - blk.mean(), color="tab:red", ls=":", lw=1,
+                label=f"surface moving block ({blk.mean():.1f} layers, mean of {blk.size} snapshots)")
+    axv.set_xlabel("mean downhill velocity v_n [(g d)^1/2]")
+    axv.set_ylabel("layer n (1 = bottom, N = free surface)")
+    axv.set_ylim(0, N + 1)
+    axv.legend(fontsize=7, loc="lower right")
+    return _finish(fig, meta)
+
+
+@_drawer("fig4")
+def _fig4(a, meta):
+    fig, ax = _new(2, 1, size=(10, 5))
+    phis, v = np.asarray(a["phis"]), np.asarray(a["v"])
+    reach = float(a["reach_bottom_deg"]) if np.isfinite(a["reach_bottom_deg"]) else np.inf
+    N = v.shape[1]
+    n = np.arange(1, N + 1)
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"]
+    for i, p in enumerate(phis):
+        axx = ax[0][0] if p < reach else ax[0][1]
+        axx.plot(v[i], n, "-", color=cmap(i / max(len(phis) - 1, 1)), lw=1, label=f"{p:g} deg")
+    ax[0][0].set_title(f"below {reach:g} deg (flow above a static bed)" if np.isfinite(reach)
+                       else "all angles", fontsize=8)
+    ax[0][1].set_title(f"from {reach:g} deg: the flow reaches the bottom (paper's inset)", fontsize=8)
+    for axx in ax[0]:
+        axx.set_xlabel("mean downhill velocity v_n [(g d)^1/2]")
+        axx.set_ylabel("layer n (1 = bottom)")
+        axx.set_ylim(0, N + 1)
+        if axx.lines:
+            axx.legend(fontsize=6, ncol=2, loc="lower right")
+    return _finish(fig, meta)
+
+
+def _ramp_axes(ax, a, key, label, marker):
+    for tag, fill, txt in (("up", True, "increasing phi"), ("down", False, "decreasing phi")):
+        p, y = np.asarray(a[f"{tag}_phi_deg"]), np.asarray(a[f"{tag}_{key}"])
+        ax.plot(p, y, marker, ms=4, lw=0, mfc=None if fill else "white",
+                label=f"{label}, {txt}", color="k" if key.endswith("_s") else "tab:blue")
+
+
+@_drawer("fig5")
+def _fig5(a, meta):
+    fig, ax = _new()
+    ax = ax[0][0]
+    _ramp_axes(ax, a, "Gamma_s", "Gamma_s", "o")
+    _ramp_axes(ax, a, "Gamma_b", "Gamma_b", "s")
+    ax.plot(a["one_grain_phi_deg"], a["one_grain_v"], "-", color="tab:red", lw=1.2,
+            label="one grain on the rough bottom (exact orbit)")
+    rate = (meta.get("settings") or {}).get("stage", {}).get("rate")
+    ax.set_xlabel("incline angle phi [deg]")
+    ax.set_ylabel("velocity gradient Gamma [(g/d)^1/2]")
+    ax.set_title(f"ramps at phi' = +-{rate:g} rad per time unit, N = "
+                 f"{(meta.get('settings') or {}).get('stage', {}).get('N')}", fontsize=8)
+    ax.legend(fontsize=7)
+    return _finish(fig, meta)
+
+
+@_drawer("fig6")
+def _fig6(a, meta):
+    fig, ax = _new()
+    ax = ax[0][0]
+    _ramp_axes(ax, a, "H_b", "H_b", "s")
+    _ramp_axes(ax, a, "H_s", "H_s", "o")
+    est = np.asarray(a["trap_estimate_H"], float)
+    ax.plot(a["trap_estimate_phi_deg"], np.where(est < 1e3, est, np.nan), "-", color="tab:green",
+            lw=1, label="uncoupled trap estimate Gamma_s^2 / [1 - cos(phi_s - phi)]")
+    N = (meta.get("settings") or {}).get("stage", {}).get("N")
+    if N:
+        ax.axhline(N, color="0.6", lw=0.8, ls="--", label=f"N = {N}")
+        ax.set_ylim(0, 1.25 * N)
+    ax.set_xlabel("incline angle phi [deg]")
+    ax.set_ylabel("flow depth H [d]")
+    ax.legend(fontsize=7)
+    return _finish(fig, meta)
+
+
+@_drawer("fig7")
+def _fig7(a, meta):
+    fig, ax = _new()
+    ax = ax[0][0]
+    for N in np.asarray(a["Ns"]).tolist():
+        ax.errorbar(a[f"N{N}_phis"], a[f"N{N}_H_b"], yerr=_err(a[f"N{N}_H_b_err"]), fmt="o-",
+                    ms=3, lw=1, label=f"N = {N}")
+    ax.set_xlabel("incline angle phi [deg]")
+    ax.set_ylabel("flow depth H_b [d]")
+    ax.legend(fontsize=7)
+    return _finish(fig, meta)
+
+
+def _sets_fig(a, meta, labels):
+    from .fits import divergence_model
+
+    fig, ax = _new()
+    ax = ax[0][0]
+    nums = meta.get("numbers", {})
+    for i, name in enumerate(np.asarray(a["sets"]).tolist()):
+        p, H, e = a[f"{name}_phis"], a[f"{name}_H_b"], _err(a[f"{name}_H_b_err"])
+        c = f"C{i}"
+        ax.errorbar(p, H, yerr=e, fmt="o", ms=3, color=c, label=labels.get(name, name))
+        if f"{name}_fit" in a:
+            al, ale, pc, pce = np.asarray(a[f"{name}_fit"]).tolist()
+            used = np.asarray(a[f"{name}_fit_used"], bool)
+            g = np.linspace(max(pc + 0.3, np.min(p)), np.max(p[used]) + 1.5, 200)
+            ax.plot(g, divergence_model(g, al, pc), "-", color=c, lw=1,
+                    label=f"fit: alpha = {al:.2f} +- {ale:.2f}, phi_c = {pc:.1f} +- {pce:.1f} deg")
+    N = (meta.get("settings") or {}).get("stage", {}).get("N")
+    if N:
+        ax.axhline(N, color="0.6", lw=0.8, ls="--")
+        ax.set_ylim(0, 1.2 * N)
+    ax.set_xlabel("incline angle phi [deg]")
+    ax.set_ylabel("flow depth H_b [d]")
+    ax.legend(fontsize=6)
+    return _finish(fig, meta)
+
+
+@_drawer("fig8")
+def _fig8(a, meta):
+    return _sets_fig(a, meta, {"ref": "rho = 1", "rho2": "rho = 2"})
+
+
+@_drawer("fig9")
+def _fig9(a, meta):
+    return _sets_fig(a, meta, {"phis35": "phi_s = 35 deg", "ref": "phi_s = 40 deg",
+                               "phis45": "phi_s = 45 deg", "phis50": "phi_s = 50 deg"})
+
+
+@_drawer("fig10")
+def _fig10(a, meta):
+    return _sets_fig(a, meta, {"J0.25": "J = 0.25", "ref": "J = 0.5", "J0.75": "J = 0.75",
+                               "J1": "J = 1"})
+
+
+@_drawer("fig11")
+def _fig11(a, meta):
+    fig, ax = _new(2, 1, size=(10, 4.8))
+    a0, a1 = ax[0]
+    z = np.asarray(a["z"])
+    a0.errorbar(a["v_trap"], z, xerr=_err(a["v_trap_err"]), fmt="o-", ms=2.5, lw=1,
+                label="trapping model, Eq. (7)")
+    a0.plot(a["v_averaged"], z, "-", color="tab:orange", label="averaged model (no traps): linear")
+    a0.invert_yaxis()
+    a0.set_xlabel("mean downhill velocity [(g d)^1/2]")
+    a0.set_ylabel("depth below the free surface [d]")
+    a0.set_title(f"phi = {float(a['phi_deg']):g} deg", fontsize=8)
+    a0.legend(fontsize=7)
+    vN, H = float(a["vN"]), float(a["H"])
+    a1.plot(np.asarray(a["v_trap"]) / vN, z / H, "o-", ms=2.5, lw=1, label="trapping model (v / v_N)")
+    zs = np.asarray(a["z_shape"]) / H
+    a1.plot(np.asarray(a["linear"]) / vN, zs, "-", color="tab:orange", label="nonlocal shocks, no traps: linear")
+    a1.plot(np.asarray(a["viscous"]) / vN, zs, "--", color="tab:green", label="viscous: 1 - (z/H)^2")
+    a1.plot(np.asarray(a["bagnold"]) / vN, zs, ":", color="tab:purple", label="Bagnold: 1 - (z/H)^3/2")
+    a1.set_ylim(min(3.0, zs.max()), 0)
+    a1.set_xlabel("v / v_N")
+    a1.set_ylabel("depth z / H_b")
+    a1.set_title(f"shapes scaled to the same v_N and H_b = {H:.1f}", fontsize=8)
+    a1.legend(fontsize=7)
+    return _finish(fig, meta)
+
+
+@_drawer("hysteresis")
+def _hyst(a, meta):
+    fig, ax = _new(2, 1, size=(10, 4.5))
+    a0, a1 = ax[0]
+    for tag, m, mfc, lab in (("up", "o", None, "increasing (random start at 16 deg)"),
+                             ("down", "o", "white", "decreasing (random start at 35 deg)"),
+                             ("rest", "^", None, "increasing from rest")):
+        if f"{tag}_phi_deg" not in a:
+            continue
+        a0.plot(a[f"{tag}_phi_deg"], a[f"{tag}_vN"], m, ms=3.5, mfc=mfc, label=lab)
+        a1.plot(a[f"{tag}_phi_deg"], a[f"{tag}_H_b"], m, ms=3.5, mfc=mfc, label=lab)
+    phi_s = 40.0
+    for axx in (a0, a1):
+        axx.axvline(phi_s, color="0.5", ls="--", lw=0.8, label="phi_s")
+        axx.set_xlabel("incline angle phi [deg]")
+    if "onset_deg" in a and np.isfinite(a["onset_deg"]):
+        a0.axvline(float(a["onset_deg"]), color="tab:red", ls=":", lw=1,
+                   label=f"onset from rest {float(a['onset_deg']):.2f} deg")
+    a0.set_ylabel("surface velocity v_N [(g d)^1/2]")
+    a1.set_ylabel("flow depth H_b [d]")
+    a0.legend(fontsize=6)
+    return _finish(fig, meta)
+
+
+@_drawer("metastable")
+def _meta(a, meta):
+    fig, ax = _new(2, 1, size=(10, 4.5))
+    a0, a1 = ax[0]
+    phis, counts = np.asarray(a["phis"]), np.asarray(a["counts"], float)
+    states = [str(s) for s in np.asarray(a["states"]).tolist()]
+    tot = np.maximum(counts.sum(-1, keepdims=True), 1)
+    bottom = np.zeros(len(phis))
+    w = 0.8 * (np.min(np.diff(phis)) if len(phis) > 1 else 1.0)
+    for i, s in enumerate(states):
+        a0.bar(phis, counts[:, i] / tot[:, 0], w, bottom=bottom, label=s, color=f"C{i}")
+        bottom += counts[:, i] / tot[:, 0]
+    a0.axvline(float(a["phi_d1_deg"]), color="k", ls=":", lw=1,
+               label=f"one-grain threshold {float(a['phi_d1_deg']):.2f} deg")
+    a0.set_xlabel("incline angle phi [deg]")
+    a0.set_ylabel("fraction of random starts")
+    a0.set_title("state after the transient (random starts)", fontsize=8)
+    a0.legend(fontsize=6)
+    a1.plot(a["ramp_phi_deg"], a["ramp_state"], "o-", ms=2.5, lw=0.8)
+    a1.set_yticks(range(len(states)))
+    a1.set_yticklabels(states, fontsize=7)
+    a1.invert_xaxis()
+    a1.set_xlabel("incline angle phi [deg] (decreasing ramp)")
+    a1.set_title("history: decreasing ramp from 16 deg", fontsize=8)
+    return _finish(fig, meta)

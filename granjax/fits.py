@@ -1,0 +1,104 @@
+"""The paper's guideline fit of the flow depth, H = alpha sin(phi) / sin(phi - phi_c) (Figs. 9
+and 10), by numpy-only least squares, with standard errors.
+
+For a fixed phi_c the model is linear in alpha, so alpha is eliminated in closed form and the
+profile chi^2(phi_c) is minimised in one dimension (a grid, then golden-section refinement);
+the covariance of (alpha, phi_c) is the Gauss-Newton (J^T W J)^-1 at the optimum, scaled by the
+reduced chi^2 when that exceeds 1 (errors under-stated by the inputs are not trusted).
+Angles in degrees at the edge, radians inside.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["divergence_model", "fit_divergence", "fit_points"]
+
+
+def divergence_model(phi_deg, alpha, phi_c_deg):
+    """alpha sin(phi) / sin(phi - phi_c) (angles in degrees); inf/negative below phi_c."""
+    phi = np.radians(np.asarray(phi_deg, float))
+    return alpha * np.sin(phi) / np.sin(phi - math.radians(phi_c_deg))
+
+
+def _profile(phi, H, w, phi_c):
+    f = np.sin(phi) / np.sin(phi - phi_c)
+    a = np.sum(w * f * H) / np.sum(w * f * f)
+    r = H - a * f
+    return np.sum(w * r * r), a
+
+
+def fit_divergence(phi_deg, H, H_err=None, *, phi_c_min_deg: float | None = None) -> dict:
+    """Least-squares fit of H = alpha sin(phi) / sin(phi - phi_c) to points (phi_deg, H).
+
+    ``H_err``: standard errors (weights 1/err^2; non-finite or non-positive errors are replaced
+    by the median of the valid ones, all-invalid means unweighted). phi_c is searched in
+    [phi_c_min_deg (default max(min(phi) - 30, 0)), min(phi)); ``at_bound`` says
+    that the best phi_c lies at an end of that range (no divergence resolved). Needs >= 3 points.
+    Returns alpha, alpha_err, phi_c (deg), phi_c_err (deg), chi2, dof, n, corr (correlation of
+    the two estimates), weighted (bool)."""
+    phi_deg = np.asarray(phi_deg, float).ravel()
+    H = np.asarray(H, float).ravel()
+    ok = np.isfinite(phi_deg) & np.isfinite(H)
+    phi_deg, H = phi_deg[ok], H[ok]
+    if H_err is None:
+        err = np.ones_like(H)
+        weighted = False
+    else:
+        err = np.asarray(H_err, float).ravel()[ok]
+        good = np.isfinite(err) & (err > 0)
+        weighted = bool(good.any())
+        err = np.where(good, err, np.median(err[good]) if weighted else 1.0)
+    n = H.size
+    if n < 3:
+        raise ValueError(f"fit needs at least 3 points, got {n}")
+    w = 1.0 / err**2
+    phi = np.radians(phi_deg)
+    top = phi.min() - 1e-9
+    lo = math.radians(phi_c_min_deg) if phi_c_min_deg is not None else \
+        max(top - math.radians(30.0), 0.0)
+    grid = np.linspace(lo, top - 1e-6, 400)
+    chi = np.array([_profile(phi, H, w, g)[0] for g in grid])
+    i = int(np.argmin(chi))
+    a_, b_ = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
+    g = (math.sqrt(5) - 1) / 2
+    c, d = b_ - g * (b_ - a_), a_ + g * (b_ - a_)
+    for _ in range(80):
+        if _profile(phi, H, w, c)[0] < _profile(phi, H, w, d)[0]:
+            b_ = d
+        else:
+            a_ = c
+        c, d = b_ - g * (b_ - a_), a_ + g * (b_ - a_)
+    phi_c = 0.5 * (a_ + b_)
+    chi2, alpha = _profile(phi, H, w, phi_c)
+    s = np.sin(phi - phi_c)
+    Ja = np.sin(phi) / s
+    Jc = alpha * np.sin(phi) * np.cos(phi - phi_c) / s**2
+    Jm = np.stack([Ja, Jc], 1)
+    dof = n - 2
+    red = chi2 / dof if dof > 0 else float("nan")
+    scale = red if not weighted else max(red, 1.0)
+    with np.errstate(all="ignore"):
+        cov = np.linalg.pinv(Jm.T @ (w[:, None] * Jm)) * (scale if np.isfinite(scale) else np.nan)
+    sa, sc = math.sqrt(max(cov[0, 0], 0.0)), math.sqrt(max(cov[1, 1], 0.0))
+    return dict(alpha=float(alpha), alpha_err=sa, phi_c=math.degrees(phi_c),
+                phi_c_err=math.degrees(sc), chi2=float(chi2), dof=dof, n=n,
+                corr=float(cov[0, 1] / (sa * sc)) if sa > 0 and sc > 0 else float("nan"),
+                weighted=weighted, at_bound=bool(i == 0 or i == grid.size - 1))
+
+
+def fit_points(phi_deg, H, N: int, *, flowing=None, frac: float = 0.6):
+    """Which points of a depth curve the guideline fit uses: flowing (``flowing`` mask, if
+    given), H > 0, and below saturation: angles before the first one where H >= frac N
+    (the fit describes the divergence, not the saturation at H = N)."""
+    phi_deg = np.asarray(phi_deg, float)
+    H = np.asarray(H, float)
+    use = np.isfinite(H) & (H > 0)
+    if flowing is not None:
+        use &= np.asarray(flowing, bool)
+    sat = np.nonzero(H >= frac * N)[0]
+    if sat.size:
+        use &= phi_deg < phi_deg[sat[0]]
+    return use

@@ -1,0 +1,191 @@
+"""The figure pipeline (granjax.reproduce, granjax.plots, `granjax reproduce` / `granjax plot`):
+the guideline fit recovers known parameters, every figure is written with its data and JSON on
+tiny settings, `plot` redraws from the data alone, bad input exits 2.
+
+Tiny settings (N <= 20, seconds per stage): the file takes well under a minute on 2 cores.
+"""
+
+import json
+import math
+
+import jax
+
+jax.config.update("jax_enable_x64", True)
+
+import matplotlib  # noqa: E402
+
+matplotlib.use("Agg")
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from granjax import cli, ramp  # noqa: E402
+from granjax import reproduce as R  # noqa: E402
+from granjax.fits import divergence_model, fit_divergence, fit_points  # noqa: E402
+
+
+# ------------------------------------------------------------------ the fit of Figs. 9 and 10
+
+def test_fit_recovers_known_alpha_and_phi_c_exactly_without_noise():
+    phi = np.arange(20.0, 34.0, 1.0)
+    H = divergence_model(phi, 2.5, 18.0)
+    f = fit_divergence(phi, H)
+    assert f["alpha"] == pytest.approx(2.5, rel=1e-6)
+    assert f["phi_c"] == pytest.approx(18.0, abs=1e-5)
+    assert f["alpha_err"] < 1e-5 and f["phi_c_err"] < 1e-5
+
+
+def test_fit_recovers_parameters_within_their_error_bars_from_noisy_data():
+    rng = np.random.default_rng(3)
+    phi = np.arange(20.0, 35.0, 0.5)
+    alpha, phi_c = 2.5, 17.0
+    H0 = divergence_model(phi, alpha, phi_c)
+    sigma = 0.05 * H0
+    pulls_a, pulls_c = [], []
+    for _ in range(40):
+        f = fit_divergence(phi, H0 + sigma * rng.standard_normal(phi.size), sigma)
+        pulls_a.append((f["alpha"] - alpha) / f["alpha_err"])
+        pulls_c.append((f["phi_c"] - phi_c) / f["phi_c_err"])
+    # the quoted errors are honest: pulls have unit spread (loosely), no bias
+    for p in (np.array(pulls_a), np.array(pulls_c)):
+        assert abs(p.mean()) < 0.6
+        assert 0.6 < p.std() < 1.6
+    f = fit_divergence(phi, H0 * 1.0, sigma)
+    assert f["chi2"] < 1e-12 and f["dof"] == phi.size - 2
+
+
+def test_fit_points_cut_saturation_and_non_flowing_points():
+    phi = np.array([14.0, 16, 18, 20, 22, 24])
+    H = np.array([0.0, 3.0, 5.0, 11.0, 21.0, 20.0])  # saturation from 0.6 N = 12
+    use = fit_points(phi, H, N=20, flowing=[False, True, True, True, True, True])
+    assert use.tolist() == [False, True, True, True, False, False]
+    with pytest.raises(ValueError, match="at least 3"):
+        fit_divergence([20.0, 21.0], [5.0, 6.0])
+
+
+# ------------------------------------------------------------------ classification helpers
+
+def test_state_classification_and_moving_block():
+    hops = np.array([[0, 0, 0, 0], [0, 0, 0, 5], [0, 0, 3, 0], [0, 0, 2, 7], [4, 0, 0, 0],
+                     [0, 0, 1, -1]])
+    assert R.classify_top(hops).tolist() == [0, 1, 2, 3, 4, 0]  # single hops: relaxation
+    held = np.array([[True, True, False, False], [False] * 4, [True] * 4])
+    assert R.moving_block(held).tolist() == [2, 4, 0]
+
+
+def test_parse_only():
+    assert R.parse_only("5, fig6,Hysteresis") == ("fig5", "fig6", "hysteresis")
+    assert R.parse_only(None) == R.FIGURES
+    with pytest.raises(ValueError, match="--only"):
+        R.parse_only("fig99")
+
+
+# ------------------------------------------------------------------ every figure, tiny settings
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    summary = R.run(out, quick=True, cfg=R.tiny_config(), progress=False, cmd="test")
+    return out, summary
+
+
+def test_every_figure_is_written_with_its_data_and_json(tiny):
+    out, summary = tiny
+    assert summary["figures"] == list(R.FIGURES)
+    for fig in R.FIGURES:
+        d = out / fig
+        for f in (f"{fig}.png", "data.npz", "data.csv", "meta.json"):
+            assert (d / f).is_file() and (d / f).stat().st_size > 0, (fig, f)
+        assert (d / f"{fig}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        meta = json.loads((d / "meta.json").read_text())
+        assert meta["figure"] == fig and meta["method"] == "stickslip"
+        assert meta["dt"] == 0.01 and meta["seed"] == 0
+        for k in ("jax", "numpy", "matplotlib", "python"):
+            assert meta["versions"][k]
+        assert "commit" in meta["git"]
+        assert meta["settings"]
+        header = (d / "data.csv").read_text().splitlines()[0].split(",")
+        assert len(header) >= 2
+    assert (out / "comparison.md").read_text().count("|") > 20
+    ramp_meta = json.loads((out / "fig5" / "meta.json").read_text())
+    assert ramp_meta["units"]["ramp_rate"] == "rad per time unit"
+    assert ramp_meta["settings"]["stage"]["rate"] == R.tiny_config()["ramps"]["rate"]
+
+
+def test_figure_data_is_physical(tiny):
+    out, _ = tiny
+    with np.load(out / "fig4" / "data.npz") as f:
+        v = f["v"]
+        assert np.all(np.diff(v, axis=1) >= -1e-12)  # v_n is a running sum of relative motion
+    with np.load(out / "fig5" / "data.npz") as f:
+        g = f["one_grain_v"]
+        assert np.all(np.isfinite(g[f["one_grain_phi_deg"] > 7.0]))
+        assert np.all(np.diff(f["up_phi_deg"]) > 0) and np.all(np.diff(f["down_phi_deg"]) < 0)
+    with np.load(out / "hysteresis" / "data.npz") as f:
+        # from rest: static (zero velocity) below phi_s, moving at its end above it
+        assert np.all(f["rest_vN"][f["rest_phi_deg"] < 39.5] == 0.0)
+        assert f["rest_vN"][-1] > 0
+        assert 39.5 <= float(f["onset_deg"]) <= 40.5
+
+
+def test_plot_redraws_from_data_without_simulating(tiny, monkeypatch, capsys):
+    out, _ = tiny
+
+    def boom(*a, **k):
+        raise AssertionError("plot must not simulate")
+
+    for name in ("steady_point", "ramp", "advance_windows", "start"):
+        monkeypatch.setattr(ramp, name, boom)
+    monkeypatch.setattr(R.Reproduction, "stage", boom)
+    for fig in ("fig3", "fig9", "metastable"):
+        png = out / fig / f"{fig}.png"
+        png.unlink()
+        assert cli.main(["plot", str(out / fig)]) == 0
+        assert png.is_file() and png.stat().st_size > 1000
+    other = out / "elsewhere.png"
+    assert cli.main(["plot", str(out / "fig5"), "--output", str(other)]) == 0
+    assert other.is_file()
+    capsys.readouterr()
+
+
+def test_cli_reproduce_quick_one_cheap_figure(tmp_path, capsys):
+    out = tmp_path / "rq"
+    rc = cli.main(["reproduce", "--quick", "--only", "fig5", "--out", str(out), "--no-progress",
+                   "--json"])
+    captured = capsys.readouterr()
+    assert rc == 0, captured.err
+    summary = json.loads(captured.out)
+    assert summary["figures"] == ["fig5"] and summary["wall_s"] > 0
+    for f in ("fig5.png", "data.npz", "data.csv", "meta.json"):
+        assert (out / "fig5" / f).is_file()
+    meta = json.loads((out / "fig5" / "meta.json").read_text())
+    assert meta["mode"] == "quick" and meta["command"].startswith("granjax reproduce --quick")
+    with np.load(out / "fig5" / "data.npz") as f:
+        assert f["down_Gamma_s"].size > 10 and np.all(np.isfinite(f["down_Gamma_s"]))
+        # the quick ramps span 16-35 deg at 2e-4 rad per time unit
+        assert f["down_phi_deg"][0] > 34.0 and f["down_phi_deg"][-1] < 17.0
+    assert "granjax reproduce: done" in captured.err
+
+
+def test_estimate_runs_nothing_and_full_costs_more(capsys):
+    assert cli.main(["reproduce", "--estimate", "--json", "--out", "unused"]) == 0
+    full = json.loads(capsys.readouterr().out)
+    assert cli.main(["reproduce", "--estimate", "--quick", "--json", "--out", "unused"]) == 0
+    quick = json.loads(capsys.readouterr().out)
+    assert full["estimate_s"] > 20 * quick["estimate_s"]
+    assert {r["stage"] for r in full["stages"]} >= {"ramps", "profiles", "metastable"}
+
+
+@pytest.mark.parametrize("argv, flag", [
+    (["reproduce", "--only", "fig99", "--out", "x"], "--only"),
+    (["reproduce", "--dt", "-1", "--out", "x"], "--dt"),
+    (["reproduce", "--seed", "-3", "--out", "x"], "--seed"),
+    (["reproduce", "--quick"], "--out"),
+    (["plot", "/nonexistent/fig5"], "path"),
+])
+def test_bad_input_exits_2_with_one_line(argv, flag, capsys, tmp_path):
+    rc = cli.main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2
+    lines = [l for l in err.splitlines() if l.strip()]
+    assert len(lines) == 1 and flag in lines[0], err
