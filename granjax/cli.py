@@ -151,6 +151,10 @@ def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
                    help="a layer reaching its trap that the force beyond turns back within "
                         "an excursion <= F rad comes to rest (default %(default)s)")
 
+    g.add_argument("--batching", choices=("auto", "vmap", "map"), default=run.batching,
+                   help="layout of a batch of runs: lax.map (one after the other), jax.vmap, or "
+                        "auto (map for stickslip, vmap for naive) (default %(default)s)")
+
     g = p.add_argument_group("output")
     g.add_argument("--json", action="store_true",
                    help="write exactly one JSON object on stdout (NaN written as null)")
@@ -179,8 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(ps, with_phi=True)
     ps.set_defaults(handler=_cmd_simulate)
 
-    pw = sub.add_parser("sweep", help="simulate a range of incline angles as one vmapped batch",
-                        description="Simulate every angle of --phi-range as one vmapped batch.")
+    pw = sub.add_parser("sweep", help="simulate a range of incline angles as one compiled batch",
+                        description="Simulate every angle of --phi-range as one compiled batch "
+                                    "(see --batching).")
     pw.add_argument("--phi-range", dest="phi_range", type=float, nargs=3, required=True,
                     metavar=("START", "STOP", "STEP"),
                     help="angles in degrees: START, START+STEP, ..., up to STOP (included when "
@@ -258,7 +263,7 @@ def _build(args, phi=None):
     run = RunSpec(dt=args.dt, t_transient=args.t_transient, t_average=args.t_average,
                   start=args.start, seed=args.seed, replicas=args.replicas, method=args.method,
                   model=args.model, omega0=args.omega0, v_catch=args.v_catch,
-                  theta_catch=args.theta_catch, batches=args.batches)
+                  theta_catch=args.theta_catch, batches=args.batches, batching=args.batching)
     return params, run
 
 

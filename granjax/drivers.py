@@ -1,4 +1,5 @@
-"""Drivers: one configuration, a vmapped batch (angles x parameters x replicas), long runs in
+"""Drivers: one configuration, a batch (angles x parameters x replicas; ``lax.map`` or ``vmap``,
+see ``RunSpec.batching``), long runs in
 chunks so that memory stays flat.
 
 Layers of the API:
@@ -309,7 +310,8 @@ def _check_inputs(params: Params, run: RunSpec):
 
 def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, label="simulate"):
     """Run every parameter set of a batched ``Params`` (leaves of shape (A,)) with
-    ``run.replicas`` replicas each, as one vmapped computation. Returns the raw per-run arrays
+    ``run.replicas`` replicas each, as one compiled computation (laid out as
+    ``run.batching`` says). Returns the raw per-run arrays
     with a leading (A, R) shape, the wall time (integration only) and the compile time."""
     A = int(np.size(np.asarray(params.phi)))
     R = run.replicas
@@ -390,7 +392,7 @@ def _run_echo(run: RunSpec) -> dict:
                 t_average=run.n_steps(run.t_average) * run.dt, start=run.start, seed=run.seed,
                 replicas=run.replicas, method=run.method, model=run.model, v_catch=run.v_catch,
                 theta_catch=run.theta_catch,
-                omega0=run.omega0, batches=len(batch_lengths(run)))
+                omega0=run.omega0, batches=len(batch_lengths(run)), batching=run.batch_layout)
 
 
 def _stats(raw_a: dict, run: RunSpec) -> dict:
@@ -415,7 +417,7 @@ def simulate(params: Params, run: RunSpec | None = None, *, progress: bool | Non
 
 
 def sweep(params: Params, phis_deg, run: RunSpec | None = None, *, progress: bool | None = None):
-    """Simulate ``params`` at each angle of ``phis_deg`` (degrees) as one vmapped batch.
+    """Simulate ``params`` at each angle of ``phis_deg`` (degrees) as one compiled batch.
 
     Returns (list of ``Result``, wall_s, compile_s)."""
     run = run or RunSpec()
