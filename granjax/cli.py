@@ -191,6 +191,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="angles in degrees: START, START+STEP, ..., up to STOP (included when "
                          "on the grid)")
     _add_common(pw, with_phi=False)
+    g = pw.add_argument_group("scale out (docs/big_sweeps.md)")
+    g.add_argument("--devices", default=None, metavar="N|all",
+                   help="split the angles x replicas over N devices or all visible ones "
+                        "(numbers bit-identical for every N >= 2; on CPU, N host devices "
+                        "through XLA_FLAGS) (default: one)")
+    g.add_argument("--resume", default=None, metavar="DIR",
+                   help="checkpoint to DIR/batch.npz after every 10 chunks and continue from it "
+                        "when present (same numbers as an uninterrupted run; a checkpoint of "
+                        "other settings is refused)")
     pw.set_defaults(handler=_cmd_sweep)
 
     pr = sub.add_parser(
@@ -213,6 +222,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--resume", action="store_true",
                     help="continue interrupted ramps from DIR/.state (same numbers as an "
                          "uninterrupted run)")
+    pr.add_argument("--refit", action="store_true",
+                    help="recompute the fits of Figs. 8-10 and comparison.md from the data "
+                         "already in --out DIR; run no simulation")
     pr.add_argument("--estimate", action="store_true",
                     help="print the stages, their pile time units and an estimated wall time; "
                          "run nothing")
@@ -429,16 +441,25 @@ def _cmd_simulate(args, out) -> None:
 
 def _cmd_sweep(args, out) -> None:
     from . import drivers as S
+    from . import sharding
 
     phis = phi_grid(*args.phi_range)
     params, run = _build(args, phi=float(phis[0]))
+    try:  # before JAX starts: --devices N may ask XLA_FLAGS for N host devices
+        sharding.request_devices(args.devices)
+        used = len(sharding.device_list(args.devices) or [None])
+    except ValueError as e:
+        raise CLIError(f"{e} (--devices)") from None
     with _precision(args.float32):
-        results, wall, comp = S.sweep(params, phis, run, progress=args.progress)
+        results, wall, comp = S.sweep(params, phis, run, progress=args.progress,
+                                      devices=args.devices, checkpoint=args.resume)
+    if not sharding.is_main_process():  # several hosts: process 0 reports
+        return
     res = [r.to_json() for r in results]
     common = {k: v for k, v in res[0].items()
               if k in ("N", "phi_s", "rho", "J") or k in results[0].run}
     obj = {"results": res, "phis": [r["phi"] for r in res], "wall_s": wall, "compile_s": comp,
-           **common}
+           "devices_used": used, **common}
     if args.json:
         _dump(obj, out)
     else:
@@ -457,6 +478,12 @@ def _cmd_reproduce(args, out) -> None:
         (f" --only {','.join(figs)}" if args.only else "") + \
         (f" --dt {args.dt:g}" if args.dt != 0.01 else "") + \
         (f" --seed {args.seed}" if args.seed else "") + f" --out {args.out}"
+    if args.refit:
+        if not Path(args.out).is_dir():
+            raise CLIError(f"out = {args.out!r} is not a directory of reproduced figures")
+        for png in R.refit(args.out):
+            out.write(f"{png}\n")
+        return
     if args.estimate:
         cfg = R.config(args.quick, dt=args.dt, seed=args.seed)
         rows = R.estimate(cfg, figs)

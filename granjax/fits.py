@@ -1,5 +1,12 @@
-"""The paper's guideline fit of the flow depth, H = alpha sin(phi) / sin(phi - phi_c) (Figs. 9
-and 10), by numpy-only least squares, with standard errors.
+"""The paper's guideline fit of the flow depth (Figs. 9 and 10), by numpy-only least squares,
+with standard errors: H = alpha sin(phi) / sin(phi_c - phi), for phi < phi_c.
+
+The captions print alpha sin(phi) / sin(phi - phi_c) and call phi_c the *divergence angle*,
+above which the flow reaches the bottom (it grows with phi_s and falls with J). As printed the
+function is negative below phi_c and decreases above it, while H grows with phi up to the
+divergence: the sign inside the denominator is a misprint, and the increasing branch
+sin(phi_c - phi) is the one fitted here (at phi = 16 deg, phi_c = 27 deg, alpha = 2.5 it gives
+H = 3.6, the paper's H ~ 3 at 16 deg).
 
 For a fixed phi_c the model is linear in alpha, so alpha is eliminated in closed form and the
 profile chi^2(phi_c) is minimised in one dimension (a grid, then golden-section refinement);
@@ -18,24 +25,25 @@ __all__ = ["divergence_model", "fit_divergence", "fit_points"]
 
 
 def divergence_model(phi_deg, alpha, phi_c_deg):
-    """alpha sin(phi) / sin(phi - phi_c) (angles in degrees); inf/negative below phi_c."""
+    """alpha sin(phi) / sin(phi_c - phi) (angles in degrees); diverges at phi_c, negative
+    above it."""
     phi = np.radians(np.asarray(phi_deg, float))
-    return alpha * np.sin(phi) / np.sin(phi - math.radians(phi_c_deg))
+    return alpha * np.sin(phi) / np.sin(math.radians(phi_c_deg) - phi)
 
 
 def _profile(phi, H, w, phi_c):
-    f = np.sin(phi) / np.sin(phi - phi_c)
+    f = np.sin(phi) / np.sin(phi_c - phi)
     a = np.sum(w * f * H) / np.sum(w * f * f)
     r = H - a * f
     return np.sum(w * r * r), a
 
 
-def fit_divergence(phi_deg, H, H_err=None, *, phi_c_min_deg: float | None = None) -> dict:
-    """Least-squares fit of H = alpha sin(phi) / sin(phi - phi_c) to points (phi_deg, H).
+def fit_divergence(phi_deg, H, H_err=None, *, phi_c_max_deg: float | None = None) -> dict:
+    """Least-squares fit of H = alpha sin(phi) / sin(phi_c - phi) to points (phi_deg, H).
 
     ``H_err``: standard errors (weights 1/err^2; non-finite or non-positive errors are replaced
     by the median of the valid ones, all-invalid means unweighted). phi_c is searched in
-    [phi_c_min_deg (default max(min(phi) - 30, 0)), min(phi)); ``at_bound`` says
+    (max(phi), phi_c_max_deg (default min(max(phi) + 30, 90))]; ``at_bound`` says
     that the best phi_c lies at an end of that range (no divergence resolved). Needs >= 3 points.
     Returns alpha, alpha_err, phi_c (deg), phi_c_err (deg), chi2, dof, n, corr (correlation of
     the two estimates), weighted (bool)."""
@@ -56,10 +64,10 @@ def fit_divergence(phi_deg, H, H_err=None, *, phi_c_min_deg: float | None = None
         raise ValueError(f"fit needs at least 3 points, got {n}")
     w = 1.0 / err**2
     phi = np.radians(phi_deg)
-    top = phi.min() - 1e-9
-    lo = math.radians(phi_c_min_deg) if phi_c_min_deg is not None else \
-        max(top - math.radians(30.0), 0.0)
-    grid = np.linspace(lo, top - 1e-6, 400)
+    bottom = phi.max() + 1e-9
+    hi = math.radians(phi_c_max_deg) if phi_c_max_deg is not None else \
+        min(bottom + math.radians(30.0), math.pi / 2)
+    grid = np.linspace(bottom + 1e-6, hi, 400)
     chi = np.array([_profile(phi, H, w, g)[0] for g in grid])
     i = int(np.argmin(chi))
     a_, b_ = grid[max(i - 1, 0)], grid[min(i + 1, grid.size - 1)]
@@ -73,9 +81,9 @@ def fit_divergence(phi_deg, H, H_err=None, *, phi_c_min_deg: float | None = None
         c, d = b_ - g * (b_ - a_), a_ + g * (b_ - a_)
     phi_c = 0.5 * (a_ + b_)
     chi2, alpha = _profile(phi, H, w, phi_c)
-    s = np.sin(phi - phi_c)
+    s = np.sin(phi_c - phi)
     Ja = np.sin(phi) / s
-    Jc = alpha * np.sin(phi) * np.cos(phi - phi_c) / s**2
+    Jc = -alpha * np.sin(phi) * np.cos(phi_c - phi) / s**2
     Jm = np.stack([Ja, Jc], 1)
     dof = n - 2
     red = chi2 / dof if dof > 0 else float("nan")

@@ -240,7 +240,7 @@ def _sets_fig(a, meta, labels):
         if f"{name}_fit" in a:
             al, ale, pc, pce = np.asarray(a[f"{name}_fit"]).tolist()
             used = np.asarray(a[f"{name}_fit_used"], bool)
-            g = np.linspace(max(pc + 0.3, np.min(p)), np.max(p[used]) + 1.5, 200)
+            g = np.linspace(np.min(p[used]) - 1.0, pc - 0.3, 200)  # up to the divergence
             ax.plot(g, divergence_model(g, al, pc), "-", color=c, lw=1,
                     label=f"fit: alpha = {al:.2f} +- {ale:.2f}, phi_c = {pc:.1f} +- {pce:.1f} deg")
     N = (meta.get("settings") or {}).get("stage", {}).get("N")

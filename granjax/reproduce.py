@@ -55,8 +55,8 @@ TITLES = {
     "fig6": "Fig. 6: flow depths H_b, H_s along the ramps, and the trap-depth estimate",
     "fig7": "Fig. 7: flow depth H_b for N = 10 to 50",
     "fig8": "Fig. 8: flow depth H_b for rho = 1 and 2",
-    "fig9": "Fig. 9: flow depth H_b for phi_s = 35 to 50 deg, with the fit alpha sin(phi)/sin(phi - phi_c)",
-    "fig10": "Fig. 10: flow depth H_b for J = 0.25 to 1, with the fit alpha sin(phi)/sin(phi - phi_c)",
+    "fig9": "Fig. 9: flow depth H_b for phi_s = 35 to 50 deg, with the fit alpha sin(phi)/sin(phi_c - phi)",
+    "fig10": "Fig. 10: flow depth H_b for J = 0.25 to 1, with the fit alpha sin(phi)/sin(phi_c - phi)",
     "fig11": "Fig. 11: trapping model vs the no-trap averaged model, viscous and Bagnold shapes",
     "hysteresis": "Sec. III C: hysteresis (decreasing, increasing ramps; start from rest)",
     "metastable": "Footnote [9]: relaxation below ~6.5 deg and the metastable states up to 16 deg",
@@ -602,20 +602,13 @@ def build(rep: Reproduction, fig: str) -> tuple[dict, dict, dict]:
             depth_N=_cfg_echo(cfg["depth_N"]), profiles=_cfg_echo(cfg["profiles"]),
             run=prof["run"]))
     if fig in FIG_SETS:
-        from .fits import fit_divergence, fit_points
         arrays, table, nums = {}, {}, {}
         N = cfg["sets"]["N"]
         names = FIG_SETS[fig]
         for name in names:
             r = rep.stage(("set", name))
             flowing = _flowing(r)
-            use = fit_points(r["phis"], r["H_b"], N, flowing=flowing)
-            fit = None
-            if use.sum() >= 3:
-                try:
-                    fit = fit_divergence(r["phis"][use], r["H_b"][use], r["H_b_err"][use])
-                except ValueError:
-                    fit = None
+            use, fit = _fit_set(r["phis"], r["H_b"], r["H_b_err"], flowing, N)
             arrays[f"{name}_phis"] = r["phis"]
             arrays[f"{name}_H_b"] = r["H_b"]
             arrays[f"{name}_H_b_err"] = r["H_b_err"]
@@ -677,6 +670,64 @@ def build(rep: Reproduction, fig: str) -> tuple[dict, dict, dict]:
         return arrays, _pad(table), dict(numbers=nums, settings=dict(stage=_cfg_echo(cfg["metastable"]),
                                                                        run=r["run"], ramp_run=rr["run"]))
     raise KeyError(fig)
+
+
+def _fit_set(phis, H_b, H_b_err, flowing, N: int):
+    """(points used, fit or None) of the guideline fit for one parameter set (Figs. 8-10).
+
+    Weights: 1 / max(SE, 5 % of H_b)^2. A standard error from a few replicas is itself
+    uncertain by tens of per cent and sometimes near zero by chance; unfloored, such a point
+    dominates the fit (measured on the full run: two of four sets of Fig. 9 then ran to the
+    edge of the phi_c search)."""
+    from .fits import fit_divergence, fit_points
+    use = fit_points(phis, H_b, N, flowing=flowing)
+    if use.sum() < 3:
+        return use, None
+    err = np.maximum(np.nan_to_num(np.asarray(H_b_err, float), nan=0.0), 0.05 * np.abs(H_b))
+    try:
+        return use, fit_divergence(phis[use], H_b[use], err[use])
+    except ValueError:
+        return use, None
+
+
+def refit(out) -> list[Path]:
+    """Recompute the guideline fits of the parameter-set figures (Figs. 8-10) from their data
+    in ``out`` and rewrite their data, meta and PNG, then ``out/comparison.md`` from every
+    figure's meta.json. No simulation. Returns the PNGs rewritten."""
+    out = Path(out)
+    pngs = []
+    for fig in FIG_SETS:
+        if not (out / fig / "data.npz").is_file():
+            continue
+        _, arrays, meta = load_figure(out / fig)
+        N = meta["settings"]["stage"]["N"]
+        for name in np.asarray(arrays["sets"]).tolist():
+            use, fit = _fit_set(arrays[f"{name}_phis"], arrays[f"{name}_H_b"],
+                                arrays[f"{name}_H_b_err"], arrays[f"{name}_flowing"], N)
+            arrays[f"{name}_fit_used"] = use
+            arrays.pop(f"{name}_fit", None)
+            if fit:
+                arrays[f"{name}_fit"] = np.array([fit["alpha"], fit["alpha_err"], fit["phi_c"],
+                                                  fit["phi_c_err"]])
+            num = meta["numbers"][name]
+            num["fit"] = fit
+            num["finite_depth_range_deg"] = (fit["phi_c"] - num["phi_d_deg"]) \
+                if fit and num.get("phi_d_deg") is not None else None
+        meta["title"] = TITLES[fig]
+        meta["refit"] = dict(date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
+                             git=git_revision())
+        d = out / fig
+        np.savez(d / "data.tmp.npz", **arrays)
+        os.replace(d / "data.tmp.npz", d / "data.npz")
+        (d / "meta.json.tmp").write_text(json.dumps(_jsonable(meta), indent=1, allow_nan=False))
+        os.replace(d / "meta.json.tmp", d / "meta.json")
+        pngs.append(redraw(d))
+    metas = {f: load_figure(out / f)[2] for f in TITLES if (out / f / "meta.json").is_file()}
+    if metas:
+        any_meta = next(iter(metas.values()))
+        (out / "comparison.md").write_text(comparison(metas, any_meta.get("command", ""),
+                                                      any_meta.get("mode", "")))
+    return pngs
 
 
 def _ramp_stop(d):
@@ -849,7 +900,7 @@ def comparison(metas: dict, cmd: str, mode: str) -> str:
     for name, d in fits.items():
         fit = d.get("fit")
         if fit:
-            row(f"fit H_b = alpha sin(phi)/sin(phi - phi_c), set {name}", "alpha ~ 2.5",
+            row(f"fit H_b = alpha sin(phi)/sin(phi_c - phi), set {name}", "alpha ~ 2.5",
                 f"alpha {_fmt(fit['alpha'], fit['alpha_err'])}, phi_c {_fmt(fit['phi_c'], fit['phi_c_err'], ' deg')}",
                 "fig8-10", f"{fit['n']} points; phi_d (flow survives) {_fmt(d.get('phi_d_deg'), unit=' deg')}"
                 + ("; phi_c at the search bound: no divergence resolved" if fit.get("at_bound") else ""))

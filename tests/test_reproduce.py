@@ -27,18 +27,19 @@ from granjax.fits import divergence_model, fit_divergence, fit_points  # noqa: E
 # ------------------------------------------------------------------ the fit of Figs. 9 and 10
 
 def test_fit_recovers_known_alpha_and_phi_c_exactly_without_noise():
-    phi = np.arange(20.0, 34.0, 1.0)
-    H = divergence_model(phi, 2.5, 18.0)
+    phi = np.arange(14.0, 26.0, 1.0)
+    H = divergence_model(phi, 2.5, 28.0)
+    assert np.all(np.diff(H) > 0)  # the flow deepens towards the divergence angle
     f = fit_divergence(phi, H)
     assert f["alpha"] == pytest.approx(2.5, rel=1e-6)
-    assert f["phi_c"] == pytest.approx(18.0, abs=1e-5)
+    assert f["phi_c"] == pytest.approx(28.0, abs=1e-5)
     assert f["alpha_err"] < 1e-5 and f["phi_c_err"] < 1e-5
 
 
 def test_fit_recovers_parameters_within_their_error_bars_from_noisy_data():
     rng = np.random.default_rng(3)
-    phi = np.arange(20.0, 35.0, 0.5)
-    alpha, phi_c = 2.5, 17.0
+    phi = np.arange(14.0, 26.0, 0.5)
+    alpha, phi_c = 2.5, 28.0
     H0 = divergence_model(phi, alpha, phi_c)
     sigma = 0.05 * H0
     pulls_a, pulls_c = [], []
@@ -145,6 +146,32 @@ def test_plot_redraws_from_data_without_simulating(tiny, monkeypatch, capsys):
     other = out / "elsewhere.png"
     assert cli.main(["plot", str(out / "fig5"), "--output", str(other)]) == 0
     assert other.is_file()
+    capsys.readouterr()
+
+
+def test_refit_rewrites_the_fits_from_the_data_without_simulating(tiny, monkeypatch, capsys):
+    out, _ = tiny
+
+    def boom(*a, **k):
+        raise AssertionError("refit must not simulate")
+
+    for name in ("steady_point", "ramp", "advance_windows", "start"):
+        monkeypatch.setattr(ramp, name, boom)
+    monkeypatch.setattr(R.Reproduction, "stage", boom)
+    (out / "comparison.md").unlink()
+    assert cli.main(["reproduce", "--refit", "--out", str(out)]) == 0
+    assert (out / "comparison.md").is_file()
+    _, arrays, meta = R.load_figure(out / "fig9")
+    assert "refit" in meta
+    for name in np.asarray(arrays["sets"]).tolist():
+        use, fit = R._fit_set(arrays[f"{name}_phis"], arrays[f"{name}_H_b"],
+                              arrays[f"{name}_H_b_err"], arrays[f"{name}_flowing"],
+                              meta["settings"]["stage"]["N"])
+        assert arrays[f"{name}_fit_used"].tolist() == use.tolist()
+        assert (meta["numbers"][name]["fit"] is None) == (fit is None)
+        if fit:
+            assert meta["numbers"][name]["fit"]["phi_c"] == pytest.approx(fit["phi_c"], rel=1e-12)
+            assert fit["phi_c"] > np.max(arrays[f"{name}_phis"][use])  # diverges above the data
     capsys.readouterr()
 
 
