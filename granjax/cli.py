@@ -98,7 +98,8 @@ def _defaults():
 def _choices():
     from .params import Method, Model, Start
 
-    return get_args(Start), get_args(Method), get_args(Model)
+    # "full": Eqs. (5)-(6), granjax.full (not a RunSpec model: its own integrator)
+    return get_args(Start), get_args(Method), get_args(Model) + ("full",)
 
 
 def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
@@ -134,7 +135,8 @@ def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
                    help="integrator: located crossings and held traps, or plain RK4 "
                         "(default %(default)s)")
     g.add_argument("--model", choices=models, default=run.model,
-                   help="Eq. (7) with traps, or the trap-free averaged model (default %(default)s)")
+                   help="Eq. (7) with traps, the trap-free averaged model, or the full model of "
+                        "Eqs. (5)-(6) (simulate only; rho unused) (default %(default)s)")
     g.add_argument("--replicas", type=int, default=run.replicas, metavar="K",
                    help="independent replicas, >= 1 (default %(default)s)")
     g.add_argument("--batches", type=int, default=run.batches, metavar="B",
@@ -274,7 +276,8 @@ def _build(args, phi=None):
                                  phi_s=args.phi_s, rho=args.rho, J=args.J)
     run = RunSpec(dt=args.dt, t_transient=args.t_transient, t_average=args.t_average,
                   start=args.start, seed=args.seed, replicas=args.replicas, method=args.method,
-                  model=args.model, omega0=args.omega0, v_catch=args.v_catch,
+                  model="trap" if args.model == "full" else args.model, omega0=args.omega0,
+                  v_catch=args.v_catch,
                   theta_catch=args.theta_catch, batches=args.batches, batching=args.batching)
     return params, run
 
@@ -431,7 +434,14 @@ def _cmd_simulate(args, out) -> None:
 
     params, run = _build(args)
     with _precision(args.float32):
-        res = S.simulate(params, run, progress=args.progress)
+        if args.model == "full":
+            from . import full
+            if args.method != "stickslip":
+                raise CLIError(f"method = {args.method!r}: the full model has one integrator "
+                               "(--method stickslip) (--method)")
+            res = full.simulate_full(params, run, progress=args.progress)
+        else:
+            res = S.simulate(params, run, progress=args.progress)
     j = res.to_json()
     if args.json:
         _dump(j, out)
@@ -444,6 +454,9 @@ def _cmd_sweep(args, out) -> None:
     from . import sharding
 
     phis = phi_grid(*args.phi_range)
+    if args.model == "full":
+        raise CLIError("model = 'full' runs with `granjax simulate --model full` (or "
+                       "granjax.full.sweep_full in Python); sweep takes trap or averaged (--model)")
     params, run = _build(args, phi=float(phis[0]))
     try:  # before JAX starts: --devices N may ask XLA_FLAGS for N host devices
         sharding.request_devices(args.devices)
