@@ -67,7 +67,7 @@ chunk): an event beyond that budget stops the run and flags it as stalled (repor
 silently skipped)."""
 
 _N_SAMPLES = 8
-_N_BISECT = 6
+_N_BISECT = 3
 _N_NEWTON = 3
 
 
