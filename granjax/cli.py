@@ -196,8 +196,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = pw.add_argument_group("scale out (docs/big_sweeps.md)")
     g.add_argument("--devices", default=None, metavar="N|all",
                    help="split the angles x replicas over N devices or all visible ones "
-                        "(numbers bit-identical for every N >= 2; on CPU, N host devices "
-                        "through XLA_FLAGS) (default: one)")
+                        "(bit-identical numbers for any N; on CPU, N host devices through "
+                        "XLA_FLAGS) (default: one)")
     g.add_argument("--resume", default=None, metavar="DIR",
                    help="checkpoint to DIR/batch.npz after every 10 chunks and continue from it "
                         "when present (same numbers as an uninterrupted run; a checkpoint of "

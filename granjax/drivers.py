@@ -9,6 +9,9 @@ Layers of the API:
 * ``simulate(params, run)`` / ``sweep(params, phis_deg, run)``: the user's edge (degrees in,
   numpy out), one compilation per shape, a progress bar for long runs, blow-ups raised as
   ``SimulationError`` with a hint, never returned as NaN.
+* ``devices=`` (``"all"``, a count): the batch split over several devices
+  (``granjax.sharding``); ``checkpoint=DIR``: resumable long runs (``granjax.checkpoint``).
+  See ``docs/big_sweeps.md``.
 
 Angles: ``Params`` holds radians; ``sweep`` takes degrees. Times in (d/g)^1/2.
 """
@@ -20,6 +23,7 @@ import sys as _sys
 import time
 import warnings
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import equinox as eqx
@@ -28,7 +32,7 @@ import jax.numpy as jnp
 from jax import lax
 import numpy as np
 
-from . import model, naive, stickslip
+from . import checkpoint as _ckpt, model, naive, sharding, stickslip
 from .observables import summarize
 from .params import Params, RunSpec, validate_finite
 from .system import PileState, System, make_system
@@ -308,13 +312,53 @@ def _check_inputs(params: Params, run: RunSpec):
         run.check_stable(Params(N=params.N, phi=phi, phi_s=phi_s, rho=rho, J=J))
 
 
-def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, label="simulate"):
+CHECKPOINT_FILE = "batch.npz"
+"""Name of a batch's checkpoint inside the folder given as ``checkpoint=`` (``--resume DIR``)."""
+
+
+def _batch_settings(params: Params, run: RunSpec, A: int, R: int, n_tr: int, lengths) -> dict:
+    """What fixes a batch's numbers (a checkpoint must carry the same): every parameter set,
+    the replicas and seed, dt, the durations in steps, the method, layout and precision."""
+    return dict(kind="granjax.run_batch", params=[_param_echo(params, a) for a in range(A)],
+                replicas=R, run=_run_echo(run) | dict(chunk=run.chunk), transient_steps=n_tr,
+                batch_steps=list(lengths), dtype=str(np.dtype(_dtype())))
+
+
+def _host_rows(tree, n: int):
+    """The first ``n`` runs of every leaf, as numpy on this process."""
+    return jax.tree_util.tree_map(lambda x: sharding.to_host(x)[:n], tree)
+
+
+def _check_head(c: _Carry, n: int):
+    """What ``_raise_if_bad`` reads, for the first ``n`` runs only (padding dropped)."""
+    from types import SimpleNamespace
+    h = lambda x: sharding.to_host(x)[:n]
+    return SimpleNamespace(bad=h(c.bad), st=SimpleNamespace(stalled=h(c.st.stalled), t=h(c.st.t)))
+
+
+def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, label="simulate",
+              devices=None, checkpoint=None):
     """Run every parameter set of a batched ``Params`` (leaves of shape (A,)) with
     ``run.replicas`` replicas each, as one compiled computation (laid out as
     ``run.batching`` says). Returns the raw per-run arrays
-    with a leading (A, R) shape, the wall time (integration only) and the compile time."""
+    with a leading (A, R) shape, the wall time (integration only) and the compile time.
+
+    ``devices``: ``None`` (one device), ``"all"``, a count or a list of devices: the A * R runs
+    are split over a 1-D mesh of them (``granjax.sharding``; padded to a multiple of the
+    device count, the padded runs thrown away); every device runs the one-device program on
+    its block, laid out as ``run.batching`` says. With the default ``lax.map`` layout a run's
+    numbers are bit-identical whatever the device count and the rest of the batch.
+
+    ``checkpoint``: a folder. The state of every run is written to ``DIR/batch.npz`` after every
+    piece of 10 chunks (atomically, ``granjax.checkpoint``) with the settings, package versions
+    and git revision; when that file exists the run continues from it, to the numbers of an
+    uninterrupted run (on any device count). A file written for other settings, or corrupted,
+    raises ``CheckpointError`` before anything runs and is left untouched."""
     A = int(np.size(np.asarray(params.phi)))
     R = run.replicas
+    n = A * R
+    mesh = sharding.make_mesh(devices)
+    n_pad = sharding.padded_size(n, mesh)
     flat = _batch_params(params, A, R)
     base = jax.random.PRNGKey(run.seed)
     keys = jnp.stack([jax.random.fold_in(base, r) for r in range(R)] * A)
@@ -323,41 +367,77 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     total = n_tr + sum(lengths)
     show = progress if progress is not None else (_sys.stderr.isatty() and total * A * R > 2e5)
     static, dyn = _split_run(run)
+    ck = None if checkpoint is None else Path(checkpoint) / CHECKPOINT_FILE
+    settings = _batch_settings(params, run, A, R, n_tr, lengths)
+    saved = (_ckpt.load(ck, settings, required=("done", "e0", "n_marks"))
+             if ck is not None and ck.exists() else None)
+    flat = sharding.put(sharding.pad_rows(flat, n_pad), mesh)
+    keys = sharding.put(sharding.pad_rows(keys, n_pad), mesh)
+
+    # Each device runs the one-device program on its block (sharding.over_devices).
+    def advance(c, m):
+        return sharding.over_devices(lambda p, cc, nn, d: _advance_batch(p, cc, nn, static, d),
+                                     mesh, flat, c, jnp.asarray(m), dyn)
+
+    def marks_of(c):
+        return sharding.to_host(sharding.over_devices(_marks_batch, mesh, flat, c))[:n]
 
     # Compile once (n_steps is a traced argument): time it on a zero-length advance.
     t0 = time.perf_counter()
-    carry = _start_batch(flat, keys, static, dyn)
-    carry = _advance_batch(flat, carry, jnp.asarray(0), static, dyn)
-    marks = _marks_batch(flat, carry)
-    jax.block_until_ready(marks)
+    carry = sharding.over_devices(lambda p, k, d: _start_batch(p, k, static, d), mesh, flat,
+                                  keys, dyn)
+    carry = advance(carry, 0)
+    marks_of(carry)
     compile_s = time.perf_counter() - t0
-    e0 = carry.e_prev
+    marks, k0, done = [], None, 0
+    if saved is None:
+        e0 = sharding.to_host(carry.e_prev)[:n]
+    else:
+        template = jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct((n,) + x.shape[1:], x.dtype), carry)
+        carry = _ckpt.tree_from_arrays(saved, template, path=ck)
+        carry = sharding.put(sharding.pad_rows(carry, n_pad), mesh)
+        e0, done = saved["e0"], int(saved["done"])
+        marks = [saved["marks"][:, i] for i in range(int(saved["n_marks"]))]
+        k0 = saved.get("k0")
+
+    def save():
+        arrays = _ckpt.tree_arrays(_host_rows(carry, n))
+        arrays["e0"] = e0
+        if marks:
+            arrays["marks"] = np.stack(marks, axis=1)
+        if k0 is not None:
+            arrays["k0"] = k0
+        if sharding.is_main_process():
+            _ckpt.save(ck, arrays, settings, done=done, n_marks=len(marks))
 
     bar = _Progress(total, label, show)
+    if done:
+        bar.update(done)
     t0 = time.perf_counter()
     piece = max(run.chunk * 10, 1)
-
-    def go(c, n):
-        while n > 0:
-            m = min(piece, n)
-            c = _advance_batch(flat, c, jnp.asarray(m), static, dyn)
-            jax.block_until_ready(c.e_prev)
-            bar.update(m)
-            _raise_if_bad(c, A, R, params, run, partial=True)
-            n -= m
-        return c
-
     try:
-        carry = go(carry, n_tr)
-        marks, k0 = [_marks_batch(flat, carry)], carry.st.k
-        for nb in lengths:
-            carry = go(carry, nb)
-            marks.append(_marks_batch(flat, carry))
-        jax.block_until_ready(marks)
+        end = 0
+        for s, seg in enumerate([n_tr] + lengths):  # the transient, then the batches
+            end += seg
+            while done < end:  # pieces counted from the segment's start (as on a resume)
+                m = min(piece, end - done)
+                carry = advance(carry, m)
+                jax.block_until_ready(carry.e_prev)
+                done += m
+                bar.update(m)
+                _raise_if_bad(_check_head(carry, n), A, R, params, run, partial=True)
+                if ck is not None:
+                    save()
+            if len(marks) == s:  # the marks are a function of the state at the boundary
+                marks.append(marks_of(carry))
+                if s == 0:
+                    k0 = sharding.to_host(carry.st.k)[:n]
     finally:
         bar.close()
     wall_s = time.perf_counter() - t0
-    raw = _outputs(None, carry, e0, jnp.stack(marks, axis=1), k0)
+    carry = _host_rows(carry, n)
+    raw = _outputs(None, carry, e0, np.stack(marks, axis=1), k0)
     raw = {k: np.asarray(v).reshape((A, R) + np.shape(v)[1:]) for k, v in raw.items()}
     _raise_if_bad(carry, A, R, params, run, partial=False)
     return raw, wall_s, compile_s
@@ -400,25 +480,31 @@ def _stats(raw_a: dict, run: RunSpec) -> dict:
     return summarize(raw_a["marks"], durations)
 
 
-def simulate(params: Params, run: RunSpec | None = None, *, progress: bool | None = None) -> Result:
+def simulate(params: Params, run: RunSpec | None = None, *, progress: bool | None = None,
+             devices=None, checkpoint=None) -> Result:
     """Simulate one parameter set (``run.replicas`` replicas, one compilation).
 
     ``params`` in radians (``Params.from_degrees`` at the edge). Returns a ``Result`` whose
     ``stats`` hold v_mean (bottom layer first, (g d)^1/2), Q, E, H_b, Gamma_b, H_s, Gamma_s
-    with standard errors, and whose ``to_json()`` is the CLI's object."""
+    with standard errors, and whose ``to_json()`` is the CLI's object. ``devices``,
+    ``checkpoint``: as ``run_batch`` (replicas split over devices; resumable)."""
     run = run or RunSpec()
     if np.ndim(params.phi) != 0:
         raise ValueError("simulate takes one parameter set; use sweep for several angles")
     _check_inputs(params, run)
-    raw, wall, comp = run_batch(params, run, progress=progress)
+    raw, wall, comp = run_batch(params, run, progress=progress, devices=devices,
+                                checkpoint=checkpoint)
     raw0 = {k: v[0] for k, v in raw.items()}
     return Result(params=_param_echo(params), run=_run_echo(run), stats=_stats(raw0, run),
                   raw=raw0, wall_s=wall, compile_s=comp)
 
 
-def sweep(params: Params, phis_deg, run: RunSpec | None = None, *, progress: bool | None = None):
+def sweep(params: Params, phis_deg, run: RunSpec | None = None, *, progress: bool | None = None,
+          devices=None, checkpoint=None):
     """Simulate ``params`` at each angle of ``phis_deg`` (degrees) as one compiled batch.
 
+    ``devices`` (``"all"``, a count, devices): the angles x replicas split over them;
+    ``checkpoint`` (a folder): resumable, see ``run_batch``.
     Returns (list of ``Result``, wall_s, compile_s)."""
     run = run or RunSpec()
     phis = np.asarray(phis_deg, dtype=float).ravel()
@@ -427,7 +513,8 @@ def sweep(params: Params, phis_deg, run: RunSpec | None = None, *, progress: boo
     validate_finite("phi", phis, -90.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
     batched = Params(N=params.N, phi=np.radians(phis), phi_s=params.phi_s, rho=params.rho, J=params.J)
     _check_inputs(batched, run)
-    raw, wall, comp = run_batch(batched, run, progress=progress, label="sweep")
+    raw, wall, comp = run_batch(batched, run, progress=progress, label="sweep", devices=devices,
+                                checkpoint=checkpoint)
     results = []
     for a in range(phis.size):
         raw_a = {k: v[a] for k, v in raw.items()}

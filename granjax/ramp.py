@@ -34,8 +34,6 @@ Angles: degrees at the edge (``*_deg`` arguments), radians inside; rates in rad 
 
 from __future__ import annotations
 
-import hashlib
-import json
 import math
 import os
 import time
@@ -46,7 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import model, stickslip
+from . import checkpoint, model, stickslip
 from .drivers import (SimulationError, _Carry, _Progress, _advance_chunk, _dtype,
                       _raise_if_bad, _split_run, _start, _traced_run)
 from .observables import flow_measures, summarize
@@ -235,33 +233,19 @@ def steady_point(params: Params, run: RunSpec, bar: _Progress | None = None,
     return stats
 
 
-def _settings_hash(obj) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
 def _save_checkpoint(path: Path, carry, j, recs, settings: dict):
-    leaves = jax.tree_util.tree_leaves(carry)
-    arrays = {f"leaf{i}": np.asarray(x) for i, x in enumerate(leaves)}
-    for k, v in _stack(recs, None).items():
-        arrays[f"rec_{k}"] = v
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, j=np.asarray(j), n_recs=np.asarray(len(recs)),
-             settings=np.asarray(json.dumps(settings, sort_keys=True, default=str)), **arrays)
-    os.replace(tmp, path)
+    arrays = checkpoint.tree_arrays(carry)
+    arrays.update({f"rec_{k}": v for k, v in _stack(recs, None).items()})
+    checkpoint.save(path, arrays, settings, j=j, n_recs=len(recs))
 
 
 def _load_checkpoint(path: Path, template, settings: dict):
-    with np.load(path, allow_pickle=False) as f:
-        saved = json.loads(str(f["settings"]))
-        if saved != json.loads(json.dumps(settings, sort_keys=True, default=str)):
-            raise ValueError(f"checkpoint {path} was written with other settings; "
-                             f"remove it or run without --resume")
-        leaves, treedef = jax.tree_util.tree_flatten(template)
-        new = [jnp.asarray(f[f"leaf{i}"], dtype=np.asarray(x).dtype) for i, x in enumerate(leaves)]
-        n = int(f["n_recs"])
-        keys = [k[4:] for k in f.files if k.startswith("rec_")]
-        recs = [{k: f["rec_" + k][i] for k in keys} for i in range(n)]
-        return jax.tree_util.tree_unflatten(treedef, new), int(f["j"]), recs
+    f = checkpoint.load(path, settings, required=("j", "n_recs"))
+    carry = checkpoint.tree_from_arrays(f, template, path=path)
+    n = int(f["n_recs"])
+    keys = [k[4:] for k in f if k.startswith("rec_")]
+    recs = [{k: f["rec_" + k][i] for k in keys} for i in range(n)]
+    return jax.tree_util.tree_map(jnp.asarray, carry), int(f["j"]), recs
 
 
 def ramp(params: Params, run: RunSpec, *, phi_from_deg: float, phi_to_deg: float,

@@ -1,0 +1,241 @@
+"""A batch of runs laid over several devices (``jax.sharding``), one host or several.
+
+The flattened batch (angles x parameter sets x replicas, ``A * R`` runs) is cut along its only
+axis into equal blocks over a 1-D ``Mesh`` of the devices (axis ``"runs"``, ``NamedSharding``),
+padded to a multiple of the device count by repeating the last run (the padded runs are
+computed and thrown away). Every device then runs, on its block, the very program a one-device
+run uses (``lax.map`` by default, see ``RunSpec.batching``): one thread per device calls it
+(``over_devices``: the devices run at the same time) and the outputs are assembled into
+arrays split over the mesh. So with the default layout a replica's numbers are bit-identical
+whatever the device count and the rest of the batch (``tests/test_sharding.py``). The price:
+one compilation per device (and block shape). One SPMD program (``shard_map``) compiles once,
+but XLA's SPMD pipeline rounds a rare event path differently from the one-device program
+(measured: a 3e-15 difference near t = 500 in 1 of 8 replicas at N = 20, then chaotic growth;
+docs/big_sweeps.md), so it is not used.
+
+Devices:
+
+* ``None``: no mesh (the plain single-device path of ``granjax.drivers``).
+* ``"all"``: every device of ``jax.devices()`` (on several hosts: every host's devices, after
+  ``jax.distributed.initialize()``).
+* an int ``n``: the first ``n`` devices; a list of ``jax.Device``: those.
+
+Several CPU devices on one machine: JAX shows one CPU device unless the environment says
+otherwise *before JAX initialises*: ``XLA_FLAGS=--xla_force_host_platform_device_count=4``.
+granjax never sets it on import; ``granjax sweep --devices 4`` sets it for its own process
+(``request_devices``) and refuses clearly when JAX is already initialised with fewer devices.
+See ``docs/big_sweeps.md`` (also for the multi-host recipe).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+from concurrent.futures import ThreadPoolExecutor
+
+import jax
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+__all__ = ["AXIS", "device_list", "make_mesh", "request_devices", "padded_size", "pad_rows",
+           "put", "to_host", "over_devices", "is_main_process"]
+
+AXIS = "runs"
+_FLAG = "--xla_force_host_platform_device_count"
+
+
+def _initialised() -> bool:
+    try:
+        from jax._src import xla_bridge
+        return bool(xla_bridge.backends_are_initialized())
+    except (ImportError, AttributeError):  # pragma: no cover - private API moved: assume yes
+        return True
+
+
+def parse_devices(value) -> int | str | None:
+    """``None``, ``"all"`` or a positive int (from a CLI string or a Python value);
+    ``ValueError`` naming ``devices`` otherwise."""
+    if value is None or value == "all":
+        return value
+    try:
+        n = int(value)
+        if isinstance(value, bool) or n != float(value) or n < 1:
+            raise ValueError
+    except (TypeError, ValueError):
+        raise ValueError(f"devices = {value!r} must be 'all' or an integer >= 1") from None
+    return n
+
+
+def request_devices(value) -> None:
+    """Make ``value`` devices (``"all"``, an int, ``None``) available, for a CLI process: when
+    JAX has not initialised yet, asks for ``n`` CPU devices through ``XLA_FLAGS`` (unless
+    XLA_FLAGS already sets a count; GPUs are not affected). When JAX is already running with
+    fewer devices, raises ``ValueError`` saying to set XLA_FLAGS before starting Python."""
+    n = parse_devices(value)
+    if not isinstance(n, int) or n == 1:
+        return
+    if not _initialised():
+        flags = os.environ.get("XLA_FLAGS", "")
+        if _FLAG not in flags:
+            os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
+    have = len(jax.devices())
+    if have < n:
+        set_by = re.search(_FLAG + r"=(\d+)", os.environ.get("XLA_FLAGS", ""))
+        hint = (f"XLA_FLAGS sets {set_by.group(0)}" if set_by else
+                "JAX was already initialised in this process")
+        raise ValueError(f"devices = {n} but only {have} device(s) are visible ({hint}); on "
+                         f"CPU start Python with XLA_FLAGS={_FLAG}={n}, or use --devices all")
+
+
+def device_list(value) -> list | None:
+    """The devices ``value`` names (see the module docstring); ``None`` for no mesh."""
+    if value is None:
+        return None
+    if isinstance(value, (list, tuple)) and value and not isinstance(value[0], (int, str)):
+        return list(value)
+    n = parse_devices(value)
+    devs = jax.devices()
+    if n == "all":
+        return devs
+    if n > len(devs):
+        raise ValueError(f"devices = {n} but only {len(devs)} device(s) are visible; on CPU set "
+                         f"XLA_FLAGS={_FLAG}={n} before JAX starts (or --devices {n} on the "
+                         f"command line), or use devices='all'")
+    return devs[:n]
+
+
+def make_mesh(devices) -> Mesh | None:
+    """1-D mesh (axis ``"runs"``) of ``device_list(devices)``; ``None`` for ``None``."""
+    devs = device_list(devices)
+    return None if devs is None else Mesh(np.array(devs), (AXIS,))
+
+
+def padded_size(n: int, mesh: Mesh | None) -> int:
+    """``n`` rounded up to a multiple of the mesh's device count."""
+    d = 1 if mesh is None else mesh.size
+    return -(-n // d) * d
+
+
+def pad_rows(tree, n_pad: int):
+    """Leaves with a leading axis of length n < n_pad get its last row repeated (as numpy, on
+    the way to ``put``); 0-d leaves and full-length ones are left alone."""
+    def f(x):
+        if np.ndim(x) == 0 or np.shape(x)[0] == n_pad:
+            return x
+        x = np.asarray(x)
+        return np.concatenate([x, np.repeat(x[-1:], n_pad - x.shape[0], axis=0)])
+    return jax.tree_util.tree_map(f, tree)
+
+
+def _spec(x):
+    return P(AXIS) if np.ndim(x) else P()
+
+
+def put(tree, mesh: Mesh | None):
+    """Place the leaves on the mesh: leading axis split over ``"runs"``, 0-d leaves replicated.
+    Works across hosts (``make_array_from_callback``: every process holds the whole value)."""
+    if mesh is None:
+        return tree
+
+    def f(x):
+        x = np.asarray(x)
+        sh = NamedSharding(mesh, _spec(x))
+        return jax.make_array_from_callback(x.shape, sh, lambda idx: x[idx])
+    return jax.tree_util.tree_map(f, tree)
+
+
+def to_host(x) -> np.ndarray:
+    """The whole array as numpy on this process (gathered from every host when several)."""
+    if jax.process_count() > 1 and isinstance(x, jax.Array) and not x.is_fully_addressable:
+        from jax.experimental import multihost_utils
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return np.asarray(x)
+
+
+def is_main_process() -> bool:
+    """Process 0 writes checkpoints and prints results."""
+    return jax.process_index() == 0
+
+
+def over_devices(fn, mesh: Mesh | None, params, xs, *shared):
+    """``fn(params, xs, *shared)`` (a one-device program, e.g. a jitted batch function) on each
+    device's block of the batch: leaves of ``params`` and ``xs`` are arrays placed by ``put``
+    (split over the mesh, or replicated for 0-d ones), ``shared`` is copied to every device.
+    The calls are made from one thread per device, so the devices run concurrently; the outputs
+    (leading run axis) are assembled into arrays split over the mesh. Every device executes the
+    same program as a one-device run (compiled once per device), so a run's numbers do not
+    depend on the device count. ``mesh=None``: a plain call."""
+    if mesh is None:
+        return fn(params, xs, *shared)
+    me = jax.process_index()
+    devs = [d for d in mesh.devices.ravel() if d.process_index == me]
+    (lp, tp), (lx, tx) = jax.tree_util.tree_flatten(params), jax.tree_util.tree_flatten(xs)
+    local = lambda x: {s.device: s.data for s in x.addressable_shards}
+    bp, bx = [local(x) for x in lp], [local(x) for x in lx]
+
+    def on(d):
+        return jax.tree_util.tree_flatten(
+            fn(tp.unflatten([b[d] for b in bp]), tx.unflatten([b[d] for b in bx]),
+               *jax.device_put(shared, d)))
+    # one thread per device: XLA:CPU runs a call on the calling thread (it releases the GIL),
+    # so threads are what makes CPU devices run at the same time; on GPUs calls return at once
+    if len(devs) == 1:
+        outs = [on(devs[0])]
+    else:
+        with ThreadPoolExecutor(max_workers=len(devs)) as pool:
+            outs = list(pool.map(on, devs))
+    sh = NamedSharding(mesh, P(AXIS))
+    leaves = []
+    for i, first in enumerate(outs[0][0]):
+        shape = (first.shape[0] * mesh.size,) + first.shape[1:]
+        leaves.append(jax.make_array_from_single_device_arrays(shape, sh, [o[0][i] for o in outs]))
+    return outs[0][1].unflatten(leaves)
+
+
+def _check(argv=None) -> list[dict]:
+    """``python -m granjax.sharding [--N 20] [--replicas 8] [--t 800] [--devices none,1,2,4]``:
+    one sweep (phi = 24 deg) per device count, best of ``--repeat`` integration wall times,
+    CPU time / wall, load average, and how far each run's final angles lie from the first
+    configuration's (0.0: bit-identical). Prints one JSON line per configuration. On CPU start
+    it with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``."""
+    import argparse
+    import json
+    import resource
+
+    ap = argparse.ArgumentParser(prog="python -m granjax.sharding")
+    ap.add_argument("--N", type=int, default=20)
+    ap.add_argument("--replicas", type=int, default=8)
+    ap.add_argument("--t", type=float, default=800.0, help="averaging time (transient: t/10)")
+    ap.add_argument("--devices", default="none,1,2,4")
+    ap.add_argument("--repeat", type=int, default=3)
+    a = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    from . import drivers
+    from .params import Params, RunSpec
+
+    p = Params.from_degrees(N=a.N, phi=24.0)
+    run = RunSpec(dt=0.01, t_transient=a.t / 10, t_average=a.t, replicas=a.replicas, batches=4)
+    cpu = lambda: sum(resource.getrusage(resource.RUSAGE_SELF)[:2])
+    rows, seen = [], {}
+    for d in a.devices.split(","):
+        dev = None if d == "none" else parse_devices(d)
+        best = None
+        for i in range(a.repeat):  # the first call compiles: its CPU time is not counted
+            c0 = cpu()
+            res, wall, comp = drivers.sweep(p, [24.0], run, devices=dev)
+            if (i > 0 or a.repeat == 1) and (best is None or wall < best[0]):
+                best = (wall, (cpu() - c0) / wall)
+        theta, H = res[0].raw["theta"], res[0].stats
+        ref = next(iter(seen.values()), theta)
+        rows.append(dict(devices=d, wall_s=round(best[0], 3), cpu_over_wall=round(best[1], 2),
+                         load=round(os.getloadavg()[0], 2),
+                         max_dtheta=[float(x) for x in np.max(np.abs(theta - ref), axis=1)],
+                         identical_to=[k for k, v in seen.items() if np.array_equal(v, theta)],
+                         H_b=round(float(H["H_b"]), 4), H_b_err=round(float(H["H_b_err"]), 4)))
+        seen[d] = theta
+        print(json.dumps(rows[-1]), flush=True)
+    return rows
+
+
+if __name__ == "__main__":
+    _check()
