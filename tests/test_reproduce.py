@@ -129,15 +129,18 @@ def test_figure_data_is_physical(tiny):
         assert 39.5 <= float(f["onset_deg"]) <= 40.5
 
 
-def test_plot_redraws_from_data_without_simulating(tiny, monkeypatch, capsys):
-    out, _ = tiny
-
+def _forbid_simulation(monkeypatch, who):
     def boom(*a, **k):
-        raise AssertionError("plot must not simulate")
+        raise AssertionError(f"{who} must not simulate")
 
     for name in ("steady_point", "ramp", "advance_windows", "start"):
         monkeypatch.setattr(ramp, name, boom)
     monkeypatch.setattr(R.Reproduction, "stage", boom)
+
+
+def test_plot_redraws_from_data_without_simulating(tiny, monkeypatch, capsys):
+    out, _ = tiny
+    _forbid_simulation(monkeypatch, "plot")
     for fig in ("fig3", "fig9", "metastable"):
         png = out / fig / f"{fig}.png"
         png.unlink()
@@ -151,13 +154,7 @@ def test_plot_redraws_from_data_without_simulating(tiny, monkeypatch, capsys):
 
 def test_refit_rewrites_the_fits_from_the_data_without_simulating(tiny, monkeypatch, capsys):
     out, _ = tiny
-
-    def boom(*a, **k):
-        raise AssertionError("refit must not simulate")
-
-    for name in ("steady_point", "ramp", "advance_windows", "start"):
-        monkeypatch.setattr(ramp, name, boom)
-    monkeypatch.setattr(R.Reproduction, "stage", boom)
+    _forbid_simulation(monkeypatch, "refit")
     (out / "comparison.md").unlink()
     assert cli.main(["reproduce", "--refit", "--out", str(out)]) == 0
     assert (out / "comparison.md").is_file()
