@@ -28,13 +28,11 @@ Protocol (per angle, one process, compilation excluded):
 from __future__ import annotations
 
 import statistics
-import time
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax import lax
 
 from granjax.params import Params, RunSpec, dt_stability_limit
 from granjax import drivers

@@ -24,7 +24,6 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import equinox as eqx
 import jax
