@@ -716,12 +716,8 @@ def refit(out) -> list[Path]:
         meta["title"] = TITLES[fig]
         meta["refit"] = dict(date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
                              git=git_revision())
-        d = out / fig
-        np.savez(d / "data.tmp.npz", **arrays)
-        os.replace(d / "data.tmp.npz", d / "data.npz")
-        (d / "meta.json.tmp").write_text(json.dumps(_jsonable(meta), indent=1, allow_nan=False))
-        os.replace(d / "meta.json.tmp", d / "meta.json")
-        pngs.append(redraw(d))
+        _write_data(out / fig, arrays, meta)
+        pngs.append(redraw(out / fig))
     metas = {f: load_figure(out / f)[2] for f in TITLES if (out / f / "meta.json").is_file()}
     if metas:
         any_meta = next(iter(metas.values()))
@@ -781,9 +777,6 @@ def write_figure(out: Path, fig: str, arrays: dict, table: dict, meta: dict) -> 
     """DIR/fig/{data.npz, data.csv, meta.json} (atomically each) and the PNG."""
     d = Path(out) / fig
     d.mkdir(parents=True, exist_ok=True)
-    tmp = d / "data.tmp.npz"
-    np.savez(tmp, **{k: np.asarray(v) for k, v in arrays.items()})
-    os.replace(tmp, d / "data.npz")
     cols = list(table)
     n = max((np.size(table[c]) for c in cols), default=0)
     with open(d / "data.csv.tmp", "w", newline="") as f:
@@ -792,10 +785,17 @@ def write_figure(out: Path, fig: str, arrays: dict, table: dict, meta: dict) -> 
         for i in range(n):
             w.writerow([_cell(table[c], i) for c in cols])
     os.replace(d / "data.csv.tmp", d / "data.csv")
+    _write_data(d, arrays, meta)
+    return redraw(d)
+
+
+def _write_data(d: Path, arrays: dict, meta: dict) -> None:
+    """d/data.npz and d/meta.json, each atomically (a temporary file, then os.replace)."""
+    np.savez(d / "data.tmp.npz", **{k: np.asarray(v) for k, v in arrays.items()})
+    os.replace(d / "data.tmp.npz", d / "data.npz")
     with open(d / "meta.json.tmp", "w") as f:
         json.dump(_jsonable(meta), f, indent=1, allow_nan=False)
     os.replace(d / "meta.json.tmp", d / "meta.json")
-    return redraw(d)
 
 
 def _cell(col, i):
