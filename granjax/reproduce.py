@@ -364,15 +364,31 @@ class Reproduction:
             run.check_stable(self._params(N, float(phi), **(over or {})))
         steps = len(phis) * s["replicas"] * (run.n_steps(s["t_transient"]) + run.n_steps(s["t_average"]))
         bar = self._bar(stage, steps)
-        pts = {}
         order = sorted(phis, reverse=True) if protocol == "descending" else list(phis)
-        carries = None
+        # One checkpoint per sweep, rewritten (atomically) after every angle: a crash or
+        # Ctrl-C loses at most the angle in progress; --resume reloads the finished angles and
+        # the staircase's end states and continues to the numbers of an uninterrupted run.
+        ck = self._ckpt(f"sweep_{_stage_name(stage)}_N{N}")
+        settings = dict(stage=_stage_name(stage), N=N, phis=[float(x) for x in order],
+                        over=over or {}, protocol=protocol, run=_run_echo(run),
+                        base=_params_echo(self._params(N, float(order[0]), **(over or {}))))
+        pts, carries = {}, None
+        if self.resume and ck.exists():
+            pts, carries = _load_points(ck, settings, self._params(N, float(order[0]), **(over or {})), run)
+            bar.update(len(pts) * steps // len(phis))
+            if pts:
+                self.log.write(f"  {_stage_name(stage)} N={N}: resumed {len(pts)} of {len(phis)} angles from {ck}\n")
+        if protocol != "descending":
+            carries = None
         try:
             for phi in order:
+                if float(phi) in pts:
+                    continue
                 pt = steady_point(self._params(N, float(phi), **(over or {})), run, bar, carries)
                 if protocol == "descending":
                     carries = pt["carries"]
                 pts[float(phi)] = pt
+                _save_points(ck, [pts[float(x)] for x in order if float(x) in pts], settings)
         finally:
             bar.close()
         pts = [pts[float(p)] for p in phis]
@@ -458,6 +474,69 @@ class Reproduction:
                           phi_to_deg=s["ramp_to"], rate=s["rate"], window=s["window"],
                           t_prepare=s["t_prepare"])
         return dict(points=pts, ramp=ramp)
+
+
+def _params_echo(p) -> dict:
+    return dict(N=p.N, phi_s=float(p.phi_s), rho=float(p.rho), J=float(p.J))
+
+
+_SEP = "__"  # entry names in a points checkpoint: p{i}__{key}[__{sub}]
+
+
+def _save_points(path, pts: list, settings: dict) -> None:
+    """Checkpoint the finished angles of a steady sweep (``ramp.steady_point`` dicts, in
+    sweep order), their replicas' end states included, atomically (``checkpoint.save``)."""
+    from . import checkpoint
+
+    arrays = {}
+    for i, pt in enumerate(pts):
+        for k, v in pt.items():
+            name = f"p{i}{_SEP}{k}"
+            if k == "carries":
+                for r, c in enumerate(v):
+                    arrays.update(checkpoint.tree_arrays(c, prefix=f"{name}{_SEP}{r}{_SEP}"))
+            elif isinstance(v, dict):
+                arrays.update({f"{name}{_SEP}{kk}": np.asarray(vv) for kk, vv in v.items()})
+            else:
+                arrays[name] = np.asarray(v)
+    checkpoint.save(path, arrays, settings, n_points=len(pts))
+
+
+def _load_points(path, settings: dict, params, run) -> tuple[dict, list | None]:
+    """The finished angles of a checkpointed sweep (``{phi: point}``) and the end states of
+    the last one's replicas; ``CheckpointError`` when the file is corrupted or belongs to
+    another sweep (nothing is written)."""
+    import jax.numpy as jnp
+    import jax
+    from . import checkpoint
+    from .ramp import start
+
+    f = checkpoint.load(path, settings, required=("n_points",))
+    template = start(params, run, 0)
+    pts, carries = {}, None
+    for i in range(int(f["n_points"])):
+        head = f"p{i}{_SEP}"
+        pt: dict = {}
+        for name, v in f.items():
+            if not name.startswith(head):
+                continue
+            key, *sub = name[len(head):].split(_SEP, 1)
+            if key == "carries":
+                continue
+            if sub:
+                pt.setdefault(key, {})[sub[0]] = v
+            elif v.ndim == 0:
+                pt[key] = str(v) if v.dtype.kind == "U" else v.item()
+            else:
+                pt[key] = v
+        carries = []
+        for r in range(run.replicas):
+            c = checkpoint.tree_from_arrays(f, template, prefix=f"{head}carries{_SEP}{r}{_SEP}", path=path)
+            carries.append(jax.tree_util.tree_map(jnp.asarray, c))
+        pt["carries"] = carries
+        phi = settings["phis"][i]
+        pts[float(phi)] = pt
+    return pts, carries
 
 
 def _run_echo(run) -> dict:

@@ -121,3 +121,60 @@ def test_atomic_save_leaves_no_temporary_file(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["x.npz"]
     f = checkpoint.load(tmp_path / "x.npz", {"s": 1})
     assert f["a"].tolist() == [0, 1, 2, 3] and int(f["done"]) == 5
+
+
+# ------------------------------------------------ granjax reproduce: the steady sweeps
+
+def _profiles_stage(out, resume=False):
+    from granjax import reproduce as R
+
+    cfg = R.tiny_config()
+    cfg["profiles"] = dict(N=4, phis=[16.0, 25.0, 34.0], t_transient=5, t_average=10,
+                           replicas=2, batches=2)
+    rep = R.Reproduction(cfg, out, progress=False, resume=resume, log=io.StringIO())
+    return rep, rep.stage("profiles")
+
+
+def test_reproduce_sweep_killed_after_an_angle_resumes_to_the_uninterrupted_numbers(tmp_path, monkeypatch):
+    _, ref = _profiles_stage(tmp_path / "ref")
+    real, calls = checkpoint.save, {"n": 0}
+
+    def save(*a, **k):
+        real(*a, **k)
+        calls["n"] += 1
+        if calls["n"] == 2:  # two of the three angles are done (descending staircase)
+            raise KeyboardInterrupt
+    monkeypatch.setattr(checkpoint, "save", save)
+    with pytest.raises(KeyboardInterrupt):
+        _profiles_stage(tmp_path / "run")
+    monkeypatch.setattr(checkpoint, "save", real)
+    ck = tmp_path / "run" / ".state" / "sweep_profiles_N4.npz"
+    assert int(np.load(ck)["n_points"]) == 2
+
+    # the staircase's end states come back too: the third angle continues from them
+    computed = []
+    from granjax import ramp
+    real_point = ramp.steady_point
+    monkeypatch.setattr(ramp, "steady_point", lambda p, *a, **k: computed.append(p.phi) or real_point(p, *a, **k))
+    rep, res = _profiles_stage(tmp_path / "run", resume=True)
+    assert len(computed) == 1 and np.degrees(float(computed[0])) == pytest.approx(16.0)
+    assert "resumed 2 of 3 angles" in rep.log.getvalue()
+    for k in ("H_b", "H_b_err", "Gamma_s", "Q", "E", "v", "v_err", "hops_last", "held_snap"):
+        np.testing.assert_array_equal(res[k], ref[k], err_msg=k)
+    for a, b in zip(res["_points"], ref["_points"]):
+        np.testing.assert_array_equal(a["theta_end"], b["theta_end"])
+
+
+def test_reproduce_sweep_refuses_a_checkpoint_of_another_sweep(tmp_path):
+    _profiles_stage(tmp_path)
+    ck = tmp_path / ".state" / "sweep_profiles_N4.npz"
+    before = _digest(ck)
+    from granjax import reproduce as R
+
+    cfg = R.tiny_config()
+    cfg["profiles"] = dict(N=4, phis=[16.0, 25.0, 34.0], t_transient=5, t_average=20,
+                           replicas=2, batches=2)
+    rep = R.Reproduction(cfg, tmp_path, progress=False, resume=True, log=io.StringIO())
+    with pytest.raises(checkpoint.CheckpointError, match="t_average"):
+        rep.stage("profiles")
+    assert _digest(ck) == before
