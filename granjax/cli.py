@@ -1,5 +1,5 @@
-"""Command-line interface: ``granjax simulate``, ``granjax sweep``, ``granjax reproduce`` and
-``granjax plot``.
+"""Command-line interface: ``granjax simulate``, ``granjax sweep``, ``granjax reproduce``,
+``granjax plot`` and ``granjax grad``.
 
 Angles are in degrees, times in (d/g)^1/2, velocities in (g d)^1/2. Defaults are the paper's
 reference case (``granjax.params.REFERENCE``) and ``RunSpec``'s defaults. The CLI runs in
@@ -169,7 +169,7 @@ def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``granjax`` argument parser (subcommands ``simulate``, ``sweep``, ``reproduce``,
-    ``plot``)."""
+    ``plot``, ``grad``)."""
     parser = _Parser(
         prog=PROG,
         description="Simulate the layered granular pile of Andreotti & Douady "
@@ -242,7 +242,81 @@ def build_parser() -> argparse.ArgumentParser:
     pp.add_argument("--output", metavar="PNG", default=None,
                     help="write the picture here instead of DIR/FIG/FIG.png (one path only)")
     pp.set_defaults(handler=_cmd_plot)
+    _add_grad(sub)
     return parser
+
+
+def _add_grad(sub) -> None:
+    """The ``grad`` subcommand: value and gradient of a flow measure (granjax.sensitivity)."""
+    ref, run = _defaults()
+    pg = sub.add_parser(
+        "grad", help="gradient of a flow measure with respect to the parameters",
+        description="Value and gradient of H_b, Q, v_top or Gamma_s with respect to phi, rho, J, "
+                    "phi_s (granjax.sensitivity; which gradient to trust when: "
+                    "docs/sensitivities.md). Derivatives per radian for angles, although the "
+                    "angles are given in degrees.")
+    g = pg.add_argument_group("pile (angles in degrees; defaults: the paper's reference case)")
+    g.add_argument("--N", type=int, default=ref["N"], metavar="N",
+                   help="number of moving layers, >= 1 (default %(default)s)")
+    g.add_argument("--phi", type=float, default=ref["phi"], metavar="DEG",
+                   help="incline angle in degrees, in (-90, 90) (default %(default)s)")
+    g.add_argument("--rho", type=float, default=ref["rho"],
+                   help="restitution (quadratic friction) coefficient, >= 0 (default %(default)s)")
+    g.add_argument("--phi-s", dest="phi_s", type=float, default=ref["phi_s"], metavar="DEG",
+                   help="static angle in degrees, in (0, 90) (default %(default)s)")
+    g.add_argument("--J", type=float, default=ref["J"], metavar="J",
+                   help="moment of inertia of a grain, units m d^2, >= 0 (default %(default)s)")
+    g = pg.add_argument_group("run (times in (d/g)^1/2)")
+    g.add_argument("--dt", type=float, default=run.dt, help="fixed step (default %(default)s)")
+    g.add_argument("--t-transient", dest="t_transient", type=float, default=run.t_transient,
+                   metavar="T", help="time discarded before averaging (default %(default)s)")
+    g.add_argument("--t-average", dest="t_average", type=float, default=run.t_average,
+                   metavar="T", help="averaging window (default %(default)s)")
+    g.add_argument("--seed", type=int, default=run.seed,
+                   help="seed of the random start; replica r uses fold_in(seed, r) "
+                        "(default %(default)s)")
+    g.add_argument("--replicas", type=int, default=run.replicas, metavar="K",
+                   help="independent replicas, >= 1; their spread gives grad_err "
+                        "(default %(default)s)")
+    g.add_argument("--batches", type=int, default=run.batches, metavar="B",
+                   help="batch means of one replica (trajectory method's grad_err) "
+                        "(default %(default)s)")
+    g.add_argument("--omega0", type=float, default=run.omega0,
+                   help="scale of the initial angular velocities, rad per time unit "
+                        "(default %(default)s)")
+    g.add_argument("--v-catch", dest="v_catch", type=float, default=run.v_catch, metavar="V",
+                   help="stick-slip catch speed (default %(default)s)")
+    g.add_argument("--theta-catch", dest="theta_catch", type=float, default=run.theta_catch,
+                   metavar="A", help="stick-slip catch excursion, rad (default %(default)s)")
+    g = pg.add_argument_group("gradient")
+    g.add_argument("--observable", choices=("H_b", "Q", "v_top", "Gamma_s"), default="H_b",
+                   help="flow measure (Eq. (8); v_top = v_N) (default %(default)s)")
+    g.add_argument("--wrt", default="phi,rho,J,phi_s", metavar="P,...",
+                   help="comma-separated parameters among phi, rho, J, phi_s "
+                        "(default %(default)s)")
+    g.add_argument("--method", choices=("auto", "periodic", "trajectory", "fd", "windowed",
+                                        "closed_form"), default="auto",
+                   help="periodic: whole periods of the one-grain orbit (exact; N = 1); "
+                        "trajectory: autodiff of a fixed window (short horizons only: for a "
+                        "chaotic pile NOT the gradient of the average); fd: central finite "
+                        "differences of the ensemble mean, common random numbers, read over "
+                        "the second half of --t-average (the chaotic pile's stationary "
+                        "gradient; needs long runs); windowed: ensemble of windowed tangents "
+                        "(the short-horizon response only, not the stationary gradient); "
+                        "closed_form: granjax.exact (N = 1). auto: periodic for N = 1, fd "
+                        "otherwise (default %(default)s)")
+    g.add_argument("--mode", choices=("auto", "forward", "reverse"), default="auto",
+                   help="jax.jacfwd or jax.jacrev (checkpointed, memory flat in T); auto: "
+                        "forward (at most 4 parameters) (default %(default)s)")
+    g.add_argument("--integrator", choices=("stickslip", "naive"), default="stickslip",
+                   help="integrator of the trajectory method; naive (fixed-step RK4) misses "
+                        "the saltation term at the traps (default %(default)s)")
+    g.add_argument("--start", choices=("random", "rest"), default=run.start,
+                   help="initial condition of the trajectory method (default %(default)s)")
+    g = pg.add_argument_group("output")
+    g.add_argument("--json", action="store_true",
+                   help='one JSON object: {"value", "grad", "grad_err", "units", ...}')
+    pg.set_defaults(handler=_cmd_grad)
 
 
 # ------------------------------------------------------------------------ helpers
@@ -528,6 +602,61 @@ def _cmd_plot(args, out) -> None:
     for p in args.paths:
         png = R.redraw(p, args.output)
         out.write(f"{png}\n")
+
+
+_GRAD_FLAGS = {"observable": "--observable", "wrt": "--wrt", "method": "--method",
+               "mode": "--mode", "N": "--N"}
+
+
+def _cmd_grad(args, out) -> None:
+    from . import sensitivity as G
+    from .params import Params, RunSpec
+
+    def flagged(e):
+        msg = " ".join(str(e).split())
+        name = msg.split(" ", 1)[0]
+        flag = _GRAD_FLAGS.get(name) or _FLAGS.get(name)
+        return CLIError(f"{msg} ({flag})" if flag else msg)
+
+    try:
+        params = Params.from_degrees(N=args.N, phi=args.phi, phi_s=args.phi_s, rho=args.rho,
+                                     J=args.J)
+        run = RunSpec(dt=args.dt, t_transient=args.t_transient, t_average=args.t_average,
+                      seed=args.seed, replicas=args.replicas, batches=args.batches,
+                      omega0=args.omega0, v_catch=args.v_catch, theta_catch=args.theta_catch,
+                      method=args.integrator, start=args.start)
+        with _precision(False):
+            res = G.gradient(params, run, args.observable, args.wrt, method=args.method,
+                             mode=args.mode)
+    except NotImplementedError as e:  # method 'fd'/'windowed' without granjax.shadowing
+        raise CLIError(f"method = {args.method!r}: {' '.join(str(e).split())} (--method)") from None
+    except ValueError as e:
+        raise flagged(e) from None
+    echo = dict(N=args.N, phi=args.phi, phi_s=args.phi_s, rho=args.rho, J=args.J, dt=args.dt,
+                t_transient=run.n_steps(run.t_transient) * run.dt,
+                t_average=run.n_steps(run.t_average) * run.dt, seed=args.seed,
+                replicas=args.replicas, integrator=args.integrator)
+    res["units"] = dict(res["units"], angles_in="degrees (the derivatives are per radian)")
+    obj = {k: res[k] for k in ("value", "grad", "grad_err", "units")}
+    obj.update({k: v for k, v in res.items() if k not in obj})
+    obj.update(echo)
+    if args.json:
+        _dump(obj, out)
+        return
+    lines = [f"pile: N = {args.N}, phi = {args.phi:g} deg, phi_s = {args.phi_s:g} deg, "
+             f"rho = {args.rho:g}, J = {args.J:g}",
+             f"gradient: method {res['method']}" + (f", mode {res['mode']}" if res["mode"] else "")
+             + f", errors from {res.get('error_source', 'n/a')}",
+             f"{args.observable} = {_f(res['value'], 0, 10).strip()}  [{res['units']['value']}]",
+             ""]
+    for w in res["wrt"]:
+        err = res["grad_err"][w]
+        lines.append(f"d {args.observable} / d {w:<6} = {_f(res['grad'][w], 14, 8)} +- "
+                     f"{_f(err, 9, 3).strip() if err is not None else 'n/a'}  "
+                     f"[{res['units'][w]}]")
+    if res.get("warning"):
+        lines += ["", f"warning: {res['warning']}"]
+    out.write("\n".join(lines) + "\n")
 
 
 # ------------------------------------------------------------------------ entry point
