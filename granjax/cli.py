@@ -386,6 +386,14 @@ def _clean(x):
     return x
 
 
+def _provenance() -> dict:
+    """What makes a results file traceable: package versions and git revision (the same
+    entries as a checkpoint's and as ``granjax reproduce``'s meta.json)."""
+    from .checkpoint import provenance
+
+    return dict(provenance())
+
+
 def _dump(obj, out) -> None:
     out.write(json.dumps(_clean(obj), allow_nan=False) + "\n")
     out.flush()
@@ -518,7 +526,7 @@ def _cmd_simulate(args, out) -> None:
             res = S.simulate(params, run, progress=args.progress)
     j = res.to_json()
     if args.json:
-        _dump(j, out)
+        _dump(j | _provenance(), out)
     else:
         _table_simulate(_clean(j), out)
 
@@ -546,7 +554,7 @@ def _cmd_sweep(args, out) -> None:
     common = {k: v for k, v in res[0].items()
               if k in ("N", "phi_s", "rho", "J") or k in results[0].run}
     obj = {"results": res, "phis": [r["phi"] for r in res], "wall_s": wall, "compile_s": comp,
-           "devices_used": used, **common}
+           "devices_used": used, **common, **_provenance()}
     if args.json:
         _dump(obj, out)
     else:
@@ -641,7 +649,7 @@ def _cmd_grad(args, out) -> None:
     obj.update({k: v for k, v in res.items() if k not in obj})
     obj.update(echo)
     if args.json:
-        _dump(obj, out)
+        _dump(obj | _provenance(), out)
         return
     lines = [f"pile: N = {args.N}, phi = {args.phi:g} deg, phi_s = {args.phi_s:g} deg, "
              f"rho = {args.rho:g}, J = {args.J:g}",

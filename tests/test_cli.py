@@ -164,7 +164,9 @@ def test_sweep_json_and_table(capsys, entry_point):
     rc, out, err = _run(capsys, argv + ["--json"])
     assert rc == 0, err
     obj = _loads(out)
-    assert set(obj) >= {"results", "wall_s", "compile_s", "phis", "N", "dt"}
+    assert set(obj) >= {"results", "wall_s", "compile_s", "phis", "N", "dt", "seed", "versions", "git"}
+    import jax as _jax  # the results carry what produced them (issue 7: provenance)
+    assert obj["versions"]["jax"] == _jax.__version__ and "commit" in obj["git"]
     assert obj["phis"] == pytest.approx([20.0, 20.1, 20.2], abs=1e-12) and "phi" not in obj
     res = obj["results"]
     assert len(res) == 3
