@@ -14,7 +14,8 @@ from jax import lax
 from . import model
 from .params import Params
 
-__all__ = ["System", "PileState", "make_system", "constrained_inverse", "spd_inverse"]
+__all__ = ["System", "PileState", "make_system", "constrained_inverse", "spd_inverse",
+           "chain_solve", "chain_solve_tridiagonal", "ChainInverse", "STRUCTURED_MIN_N"]
 
 
 class System(eqx.Module):
@@ -27,7 +28,7 @@ class System(eqx.Module):
     rho: jax.Array
     J: jax.Array
     K: jax.Array  # (N, N) inertia of Eq. (7) times W
-    Kinv: jax.Array  # K^-1
+    Kinv: jax.Array  # K^-1: the dense matrix, or ChainInverse (an O(N) operator) for N >= STRUCTURED_MIN_N; use as Kinv @ v
     W: jax.Array  # (N,) N + 1 - n
     lower: jax.Array  # -sin(phi_s + phi)
     upper: jax.Array  # sin(phi_s - phi)
@@ -45,13 +46,34 @@ class System(eqx.Module):
         return model.displacement(theta, k, self.phi_s)
 
 
-def make_system(params: Params, trap: bool = True, dtype=None) -> System:
+STRUCTURED_MIN_N = 500
+"""From this N on, ``make_system`` represents K^-1 by ``ChainInverse`` (O(N) per product)
+instead of the dense matrix (O(N^2)): measured by ``python -m benchmarks scaling`` (naive RK4
+step, 2-core CPU: the structured solve is 3.3x faster for one pile at N = 500 and 8.8x at
+N = 1000, 1.2x for a vmapped batch of 16 at N = 1000; the dense product is faster below,
+e.g. 2.6x at N = 200 for one pile). Only ``Kinv @ v`` products use it (``granjax.naive``);
+the stick-slip method uses the constrained inverse P."""
+
+
+def make_system(params: Params, trap: bool = True, dtype=None, solve: str = "auto") -> System:
+    """The derived constants of ``params`` (built inside ``jit``, so gradients flow).
+
+    ``solve``: how ``System.Kinv`` applies K^-1: ``"dense"`` (the N x N inverse),
+    ``"structured"`` (``ChainInverse``: ``chain_solve``, O(N)) or ``"auto"`` (default:
+    structured for N >= ``STRUCTURED_MIN_N``, chosen by measurement)."""
+    if solve not in ("auto", "dense", "structured"):
+        raise ValueError(f"solve = {solve!r} must be one of 'auto', 'dense', 'structured'")
     dtype = dtype or jnp.result_type(float)
     N = params.N
     cast = lambda x: jnp.asarray(x, dtype)
     phi, phi_s, rho, J = cast(params.phi), cast(params.phi_s), cast(params.rho), cast(params.J)
     K = model.chain_matrix(N, J).astype(dtype)
-    Kinv = constrained_inverse(K, jnp.zeros(N, bool))
+    if solve == "auto":
+        solve = "structured" if N >= STRUCTURED_MIN_N else "dense"
+    if solve == "structured":
+        Kinv = ChainInverse(N=N, J=J)
+    else:
+        Kinv = constrained_inverse(K, jnp.zeros(N, bool))
     lower, upper = model.trap_bounds(phi, phi_s)
     return System(N=N, trap=trap, phi=phi, phi_s=phi_s, rho=rho, J=J, K=K, Kinv=Kinv,
                   W=model.weights(N, dtype), lower=lower, upper=upper)
@@ -89,6 +111,77 @@ def spd_inverse(A: jax.Array) -> jax.Array:
         return B - jnp.outer(f, r)
 
     return lax.fori_loop(0, n, sweep, A)
+
+
+# ------------------------------------------------------------------ structured O(N) solve
+
+def _t_matvec(v: jax.Array) -> jax.Array:
+    """T v for T = (L^T L)^-1 = Delta Delta^T (Delta = L^-1, the lower bidiagonal difference
+    operator): tridiagonal, diagonal (1, 2, ..., 2), off-diagonals -1. Along the last axis."""
+    zero = jnp.zeros(v.shape[:-1] + (1,), v.dtype)
+    up = jnp.concatenate([v[..., 1:], zero], -1)
+    down = jnp.concatenate([zero, v[..., :-1]], -1)
+    diag = jnp.where(jnp.arange(v.shape[-1]) == 0, 1.0, 2.0).astype(v.dtype)
+    return diag * v - up - down
+
+
+def chain_solve_tridiagonal(N: int, J, dtype=None):
+    """The tridiagonal S = T + J D T D of ``chain_solve`` as (lower, diagonal, upper) bands,
+    the layout of ``lax.linalg.tridiagonal_solve`` (lower[0] = upper[-1] = 0).
+
+    Diagonal (1 + J) (1, 2, ..., 2), off-diagonals J - 1 (D T D flips the sign of T's
+    off-diagonals). S is symmetric positive definite for J >= 0 (a sum of two SPD matrices)."""
+    dtype = dtype or jnp.result_type(float)
+    J = jnp.asarray(J, dtype)
+    diag = (1.0 + J) * jnp.where(jnp.arange(N) == 0, 1.0, 2.0).astype(dtype)
+    off = (J - 1.0) * jnp.ones(N, dtype)
+    return off.at[0].set(0.0), diag, off.at[-1].set(0.0)
+
+
+def chain_solve(b: jax.Array, J) -> jax.Array:
+    """K^-1 b in O(N) (along the last axis of ``b``; leading axes are a batch), without
+    forming K^-1: the structured alternative to the dense product ``System.Kinv @ b``.
+
+    K = M + J D M D with M = L^T L (L the lower-triangular matrix of ones, D = diag((-1)^n)),
+    and M^-1 = T is tridiagonal (``_t_matvec``). Write a = M x, c = M D x: then
+    a + J D c = b and T c = D x = D T a. Eliminating a = b - J D c gives
+
+        (T + J D T D) c = D T b,        x = T (b - J D c),
+
+    one tridiagonal SPD solve (LAPACK gtsv through ``lax.linalg.tridiagonal_solve``:
+    differentiable, batched) and three O(N) band products. Agrees with the dense K^-1 b to
+    ~1e-14 relative at N = 50 (``tests/test_bench_throughput_smoke.py``). Faster than the
+    dense product only at large N (see ``docs/benchmarks/scaling.md``). For the free layers
+    only (held layers at rest, ``constrained_inverse``) it does not apply as it stands."""
+    N = b.shape[-1]
+    D = model.alternating(N, b.dtype)
+    lo, di, up = chain_solve_tridiagonal(N, J, b.dtype)
+    r = D * _t_matvec(b)
+    flat = r.reshape(-1, N).T  # (N, batch): the RHS columns of one gtsv call
+    c = lax.linalg.tridiagonal_solve(lo, di, up, flat).T.reshape(r.shape)
+    return _t_matvec(b - J * D * c)
+
+
+class ChainInverse(eqx.Module):
+    """K^-1 as an operator: ``op @ b`` is ``chain_solve(b, J)`` (O(N) per vector, no N x N
+    matrix). A drop-in for the dense ``System.Kinv`` where only products ``Kinv @ v`` are
+    taken (``granjax.naive``); ``dense()`` builds the matrix (for checks)."""
+
+    N: int = eqx.field(static=True)
+    J: jax.Array
+
+    @property
+    def shape(self):
+        return (self.N, self.N)
+
+    def __matmul__(self, b):
+        if b.shape[0] != self.N:
+            raise ValueError(f"ChainInverse of size {self.N} applied to a vector of length {b.shape[0]}")
+        # operator @ (N,) or (N, m): solve along the first axis
+        return chain_solve(b.T, self.J).T if b.ndim == 2 else chain_solve(b, self.J)
+
+    def dense(self) -> jax.Array:
+        return chain_solve(jnp.eye(self.N, dtype=jnp.result_type(self.J)), self.J).T
 
 
 class PileState(eqx.Module):
