@@ -1,4 +1,4 @@
-"""``python -m benchmarks {cost,dtconv,all} [--quick] [--out docs/benchmarks]``."""
+"""``python -m benchmarks {cost,dtconv,workprec,lyapunov,stress,all} [--quick] [--out docs/benchmarks]``."""
 
 from __future__ import annotations
 
@@ -16,7 +16,8 @@ def _floats(s: str) -> list[float]:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
-    ap.add_argument("which", choices=["cost", "dtconv", "all"])
+    ap.add_argument("which", choices=["cost", "dtconv", "workprec", "lyapunov", "stress",
+                                       "throughput", "scaling", "compile", "all"])
     ap.add_argument("--quick", action="store_true",
                     help="smoke version (tiny sizes, seconds); writes <name>_quick.md/.json")
     ap.add_argument("--out", default="docs/benchmarks", help="output folder (default docs/benchmarks)")
@@ -36,6 +37,14 @@ def main(argv=None) -> int:
     g.add_argument("--replicas", type=int, default=None)
     g.add_argument("--t-average", type=float, default=None, help="averaging window, time units")
     g.add_argument("--dts", type=_floats, default=None, help="steps to compare, e.g. 0.02,0.01")
+    g = ap.add_argument_group("workprec, lyapunov, stress")
+    g.add_argument("--parts", default=None,
+                   help="workprec: which parts, e.g. orbit,traj,stats (default all)")
+    g.add_argument("--segments", type=int, default=None,
+                   help="lyapunov: renormalisation pieces per replica")
+    g.add_argument("--cases", default=None, help="stress: which cases, comma-separated (default all)")
+    g.add_argument("--long-t", type=float, default=None,
+                   help="stress: length of the longest run, time units (default 1e5)")
     a = ap.parse_args(argv)
 
     from . import cost, dtconv
@@ -47,6 +56,26 @@ def main(argv=None) -> int:
     if a.which in ("dtconv", "all"):
         dtconv.run(a.quick, a.out, with_naive=a.with_naive,
                    overrides=dict(common, replicas=a.replicas, t_average=a.t_average, dts=a.dts))
+    if a.which in ("lyapunov", "all"):  # before workprec, which quotes its exponent
+        from . import lyapunov
+        lyapunov.run(a.quick, a.out, dict(N=a.N, seed=a.seed, replicas=a.replicas,
+                                          t_transient=a.t_transient, segments=a.segments))
+    if a.which in ("workprec", "all"):
+        from . import workprec
+        workprec.run(a.quick, a.out, dict(seed=a.seed, parts=a.parts, replicas=a.replicas,
+                                          t_transient=a.t_transient, t_average=a.t_average))
+    if a.which in ("stress", "all"):
+        from . import stress
+        stress.run(a.quick, a.out, dict(cases=a.cases, long_t=a.long_t))
+    if a.which in ("throughput", "all"):
+        from . import throughput
+        throughput.run(a.quick, a.out, dict(seed=a.seed, reps=a.reps))
+    if a.which in ("scaling", "all"):
+        from . import scaling
+        scaling.run(a.quick, a.out, dict(reps=a.reps))
+    if a.which in ("compile", "all"):
+        from . import compile_time
+        compile_time.run(a.quick, a.out, {})
     return 0
 
 

@@ -217,6 +217,12 @@ class RunSpec(eqx.Module):
         if (not isinstance(self.seed, (int, np.integer)) or isinstance(self.seed, bool)
                 or not 0 <= self.seed < 2**32):
             raise ValueError(f"seed = {self.seed!r} must be an integer in [0, 2^32)")
+        if _concrete(self.dt) and _concrete(self.t_average) and self.t_average > 0 \
+                and self.n_steps(self.t_average) == 0:
+            # a window that rounds to zero steps would return the statistics of a pile at rest
+            raise ValueError(f"t_average = {self.t_average:g} is shorter than half a step (dt = "
+                             f"{self.dt:g}): rounded to whole steps, the averaging window holds none; "
+                             f"allowed: 0 (no window) or a window of at least one step (>= {self.dt:g})")
 
     @property
     def batch_layout(self) -> str:

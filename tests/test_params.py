@@ -56,3 +56,11 @@ def test_params_are_immutable():
         p.phi = 0.3
     q = p.replace(phi=0.3)
     assert q.phi == 0.3 and p.phi != 0.3
+
+
+def test_averaging_window_shorter_than_half_a_step_is_refused():
+    # it would hold no step and report the statistics of a pile at rest (H = Gamma = 0)
+    with pytest.raises(ValueError, match=r"^t_average = 0.004 is shorter than half a step"):
+        RunSpec(dt=0.01, t_average=0.004)
+    assert RunSpec(dt=0.01, t_average=0.0).n_steps(0.0) == 0  # an empty window, asked for
+    assert RunSpec(dt=0.01, t_average=0.006).n_steps(0.006) == 1
