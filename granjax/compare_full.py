@@ -1,24 +1,27 @@
 """The full model (Eqs. (3)-(6), ``granjax.full``) against the simplified Eq. (7).
 
-    python -m granjax.compare_full --quick --out DIR      # a few minutes on 2 cores
-    python -m granjax.compare_full --out DIR               # longer runs (tens of minutes)
+    python -m granjax.compare_full --quick --out DIR      # N = 10 only: 23 s (2 cores, load 1.3)
+    python -m granjax.compare_full --out DIR               # N = 10, 20, 50: 22 min (load 6-10)
 
-Writes DIR/compare_full.png (the figure), DIR/compare_full.npz (every array plotted) and
-DIR/compare_full.json (the numbers: N = 1 exact comparison and effective rho, then for each N
-the H_b(phi) of both models, phi_d and phi_c estimates, the runs' settings and costs).
+Writes DIR/full_compare/ (full_compare.png, data.npz, data.csv, meta.json: the figure
+``full_compare`` of ``granjax reproduce``, drawn by ``granjax.plots``) and DIR/compare_full.json
+(the numbers, with the simulated N = 1 check).
 
 N = 1 is exact on both sides (quadratures: ``granjax.full.one_grain_full_mean_velocity`` and
 ``granjax.exact.one_grain_mean_velocity``), checked against a simulation of the full model.
-For N > 1 both models start from the same random states (same seeds) at each angle, discard
-``t_transient`` and average over ``t_average``; the simplified model is run at the paper's
-reference rho = 1 and at its estimate rho = sin^2(phi_s)/phi_s. Transients at low angles
-last thousands of time units (README): the quick numbers are indicative, not converged.
+For N > 1 both models follow the same descending staircase in angle (the protocol of
+``granjax reproduce``): each replica starts randomly at the largest angle (the same random
+start for both models), each lower angle continues from the previous end state, then a
+transient and an average in batches; standard errors from the replicas. The simplified model
+runs at the paper's reference rho = 1 and at its estimate rho = sin^2(phi_s)/phi_s.
 
-phi_d (N > 1): the midpoint between the largest angle of the grid where the pile is at rest at
-the end of the run and the next angle (where it flows). phi_half: the angle where H_b first
-reaches N / 2 (the run-away of the flow depth; our operational phi_c). phi_c_fit: the fit
-H_b = alpha sin(phi) / sin(phi - phi_c) of the paper's Figs. 9-10 over the angles where
-1 < H_b < 0.8 N (null with fewer than three such angles or when the fit is ill-posed).
+phi_d (N > 1): bracketed by the lowest angle from which every larger angle of the staircase
+still flows (at least half the replicas: the top grain moved by >= 2 grains in the last batch)
+and the grid angle below it. phi_half: the angle where H_b reaches N / 2 (our operational
+phi_c: the run-away of the flow depth), with its spread from H_b -+ its standard error.
+phi_c of the fit H_b = alpha sin(phi) / sin(phi_c - phi) (``granjax.fits``: the corrected form of
+the paper's Figs. 9-10; the printed sin(phi - phi_c) is a misprint) over the flowing,
+unsaturated angles (``granjax.reproduce._fit_set``).
 """
 
 from __future__ import annotations
@@ -31,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["compare", "one_grain_table", "fit_phi_c", "half_depth_angle", "estimate_phi_d", "main"]
+__all__ = ["compare", "plan", "figure_data", "one_grain_table", "compare_piles", "staircase",
+           "pile_numbers", "renumber", "phi_d_bracket", "half_depth_angle", "half_depth_with_error", "main"]
 
 
 def _rho_fit_velocity(v_target, phi, phi_s, J):
@@ -75,23 +79,12 @@ def one_grain_table(phi_s, J, phis_deg):
                 phi_d_rho_paper_deg=math.degrees(phi_d_p), rho_fit_phi_d=rho_d)
 
 
-def estimate_phi_d(phis_deg, v_top, tol=1e-3):
-    """Midpoint between the last angle at rest (v_N <= tol) and the next one; None if the
-    grid does not bracket it."""
-    phis = np.asarray(phis_deg, float)
-    flows = np.asarray(v_top, float) > tol
-    if flows.all() or not flows.any():
-        return None
-    i = int(np.max(np.nonzero(~flows)[0]))
-    if i + 1 >= phis.size:
-        return None
-    return 0.5 * (phis[i] + phis[i + 1])
-
-
 def half_depth_angle(phis_deg, H, N):
-    """The angle where H_b first reaches N / 2 (linear interpolation on the grid): where the
-    flow depth runs away towards the whole pile (None if the grid does not bracket it)."""
+    """The angle where H_b first reaches N / 2 going up the grid (linear interpolation): where
+    the flow depth runs away towards the whole pile (None if the grid does not bracket it)."""
     phis, H = np.asarray(phis_deg, float), np.asarray(H, float)
+    o = np.argsort(phis)
+    phis, H = phis[o], H[o]
     above = np.nonzero(H >= 0.5 * N)[0]
     if above.size == 0 or above[0] == 0:
         return None
@@ -99,143 +92,135 @@ def half_depth_angle(phis_deg, H, N):
     return float(phis[i - 1] + (0.5 * N - H[i - 1]) / (H[i] - H[i - 1]) * (phis[i] - phis[i - 1]))
 
 
-def fit_phi_c(phis_deg, H, N):
-    """Least-squares fit H = alpha sin(phi)/sin(phi - phi_c) over 1 < H < 0.8 N.
-    Returns (phi_c_deg, alpha), or (None, None) when fewer than three angles qualify or the
-    fit ends on a bound of phi_c (ill-posed)."""
-    from scipy.optimize import curve_fit
-    phis = np.asarray(phis_deg, float)
-    H = np.asarray(H, float)
-    sel = (H > 1.0) & (H < 0.8 * N)
-    if sel.sum() < 3:
-        return None, None
-    x, y = np.radians(phis[sel]), H[sel]
-    model = lambda p, a, c: a * np.sin(p) / np.sin(p - c)
-    lo, hi = math.radians(1.0), x.min() - 1e-3
-    if hi <= lo:
-        return None, None
-    try:
-        (a, c), _ = curve_fit(model, x, y, p0=(2.5, 0.5 * (lo + hi)), bounds=([0.0, lo], [100.0, hi]))
-    except (RuntimeError, ValueError):
-        return None, None
-    if min(c - lo, hi - c) < 1e-3:
-        return None, None
-    return math.degrees(c), float(a)
-
-
-def _plan(quick: bool):
-    """Angles (deg) and durations per N. t_tr/t_av: the full model; t7: Eq. (7)'s transient
-    and window (cheap, so longer in the default plan: closer to its steady state)."""
-    grid = [14, 16, 18, 20, 22, 24, 26, 28, 32]
+def plan(quick: bool) -> dict:
+    """Settings of the comparison (angles in deg, times in time units). ``piles``: per N the
+    descending staircase of both models (the same for the full model and Eq. (7)); ``one_grain``:
+    angles of the exact N = 1 tables; ``one_grain_sim``: the simulated N = 1 check (standalone
+    ``compare`` only). Quick: N = 10 only, short (a smoke test, seconds of simulation)."""
     if quick:
-        return dict(dt=0.01, one_grain_sim=dict(phis=[20.0, 30.0, 45.0], t=200.0),
-                    piles={10: dict(phis=grid, t_tr=100.0, t_av=100.0, t7=100.0),
-                           20: dict(phis=grid, t_tr=100.0, t_av=100.0, t7=100.0),
-                           50: dict(phis=[18, 22, 26, 30], t_tr=50.0, t_av=50.0, t7=50.0)},
-                    profile_phis=[20, 24, 28], energy_tol=1e-10)
-    return dict(dt=0.01, one_grain_sim=dict(phis=[20.0, 30.0, 45.0], t=1000.0),
-                piles={10: dict(phis=grid, t_tr=1000.0, t_av=1000.0, t7=2000.0),
-                       20: dict(phis=grid, t_tr=500.0, t_av=500.0, t7=2000.0),
-                       50: dict(phis=[18, 22, 26, 30], t_tr=200.0, t_av=200.0, t7=2000.0)},
-                profile_phis=[20, 24, 28], energy_tol=1e-10)
+        return dict(dt=0.01, energy_tol=1e-10, one_grain=(16.0, 60.0, 4.0),
+                    one_grain_sim=dict(phis=[20.0, 30.0, 45.0], t=200.0),
+                    piles={10: dict(phis=[14.0, 18.0, 22.0, 26.0, 30.0], t_transient=30.0,
+                                    t_average=30.0, replicas=2, batches=2)},
+                    profile_phis=[18.0, 22.0, 30.0])
+    grid = [14.0, 16.0, 18.0, 20.0, 22.0, 24.0, 26.0, 28.0, 32.0]
+    return dict(dt=0.01, energy_tol=1e-10, one_grain=(16.0, 60.0, 2.0),
+                one_grain_sim=dict(phis=[20.0, 30.0, 45.0], t=1000.0),
+                piles={10: dict(phis=grid, t_transient=200.0, t_average=200.0, replicas=4,
+                                batches=4),
+                       20: dict(phis=grid, t_transient=150.0, t_average=150.0, replicas=3,
+                                batches=3),
+                       50: dict(phis=[18.0, 22.0, 26.0, 30.0], t_transient=50.0,
+                                t_average=50.0, replicas=2, batches=2)},
+                profile_phis=[18.0, 22.0, 26.0, 32.0])
+
+
+def figure_data(spec: dict, *, phi_s_deg: float = 40.0, J: float = 0.5, seed: int = 0,
+                bar=None, say=None) -> tuple[dict, dict, dict]:
+    """(arrays, table, numbers) of the ``full_compare`` figure from a ``plan``-like ``spec``:
+    the exact N = 1 comparison (``one_grain_table``) and both models along the same descending
+    staircase for each N of ``spec["piles"]`` (``compare_piles``). ``granjax reproduce`` and
+    ``compare`` both write it with ``granjax.reproduce.write_figure``."""
+    phi_s = math.radians(phi_s_deg)
+    lo, hi, step = spec["one_grain"]
+    g = one_grain_table(phi_s, J, np.arange(lo, hi + 1e-9, step))
+    arrays = {f"n1_{k}": np.asarray(v, float) for k, v in g.items() if np.ndim(v) == 1}
+    piles = {int(N): s for N, s in spec["piles"].items()}
+    pa, pn = compare_piles(piles, phi_s_deg=phi_s_deg, J=J, dt=spec["dt"], seed=seed,
+                           energy_tol=spec["energy_tol"], rho_paper=g["rho_paper"], bar=bar,
+                           say=say)
+    arrays.update(pa)
+    arrays["Ns"] = np.array(sorted(piles))
+    arrays["profile_phis"] = np.asarray(spec["profile_phis"], float)
+    one = dict(restitution=g["restitution"], rho_paper=g["rho_paper"],
+               phi_d_full_deg=g["phi_d_full_deg"], phi_d_rho1_deg=g["phi_d_rho1_deg"],
+               phi_d_rho_paper_deg=g["phi_d_rho_paper_deg"], rho_fit_phi_d=g["rho_fit_phi_d"])
+    arrays["n1_scalars"] = np.array([one[k] for k in sorted(one)])
+    table = dict(one_grain_phi_deg=g["phi_deg"], one_grain_v_full=g["v_full"],
+                 one_grain_v_rho1=g["v_rho1"], one_grain_rho_fit_velocity=g["rho_fit_velocity"])
+    for N in sorted(piles):
+        table[f"N{N}_phi_deg"] = pa[f"N{N}_phis"]
+        for name in ("full", "rho1", "rho_paper"):
+            for k in ("H_b", "H_b_err", "v_top", "v_top_err", "Gamma_s", "flowing"):
+                table[f"N{N}_{name}_{k}"] = np.asarray(pa[f"N{N}_{name}_{k}"], float)
+    return arrays, table, dict(one_grain=one, piles=pn)
 
 
 def compare(quick: bool = True, out: str | Path = "compare_full_out", *, phi_s_deg: float = 40.0,
             J: float = 0.5, seed: int = 0, verbose: bool = True) -> dict:
-    """Run the comparison, write the PNG, NPZ and JSON into ``out``; return the JSON dict."""
+    """Run the comparison and write ``out/full_compare/`` (PNG, data.npz, data.csv,
+    meta.json: the figure ``full_compare`` of ``granjax reproduce``, same drawer) and
+    ``out/compare_full.json`` (the numbers, plus the simulated N = 1 check). Returns that
+    JSON dict."""
     from . import drivers, full
+    from . import reproduce as R
     from .params import Params, RunSpec
     drivers.enable_x64()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    plan = _plan(quick)
+    spec = plan(quick)
     phi_s = math.radians(phi_s_deg)
     say = print if verbose else (lambda *a, **k: None)
     t_start = time.perf_counter()
+    cmd = f"python -m granjax.compare_full {'--quick ' if quick else ''}--out {out}"
 
-    # ---- N = 1, exact
-    g = one_grain_table(phi_s, J, np.arange(16.0, 61.0, 2.0))
-    say(f"N = 1: phi_d full {g['phi_d_full_deg']:.3f} deg, Eq. (7) rho=1 {g['phi_d_rho1_deg']:.3f}, "
-        f"rho=sin^2/phi_s {g['phi_d_rho_paper_deg']:.3f}; rho matching phi_d {g['rho_fit_phi_d']:.3f}")
     # ---- N = 1, simulated (checks the integrator against the quadrature)
-    sim = plan["one_grain_sim"]
+    sim = spec["one_grain_sim"]
     # omega0 = 2: start fast enough to land on the flowing orbit (rest is also stable)
-    run1 = RunSpec(dt=plan["dt"], t_transient=sim["t"], t_average=sim["t"], batches=4, seed=seed,
+    run1 = RunSpec(dt=spec["dt"], t_transient=sim["t"], t_average=sim["t"], batches=4, seed=seed,
                    omega0=2.0)
     res1, _, _ = full.sweep_full(Params.from_degrees(N=1, phi=20.0, phi_s=phi_s_deg, J=J),
-                                 sim["phis"], run1, energy_tol=plan["energy_tol"])
+                                 sim["phis"], run1, energy_tol=spec["energy_tol"])
     v_sim1 = np.array([r["v_mean"][0] for r in res1])
     v_ex1 = np.array([full.one_grain_full_mean_velocity(math.radians(p), phi_s, J)
                       for p in sim["phis"]])
-    say("N = 1 simulated / exact:", np.round(v_sim1 / v_ex1 - 1, 6))
+    say("N = 1 simulated / exact - 1:", np.round(v_sim1 / v_ex1 - 1, 6))
 
-    summary = dict(
-        command=f"python -m granjax.compare_full {'--quick ' if quick else ''}--out {out}",
-        phi_s_deg=phi_s_deg, J=J, seed=seed, dt=plan["dt"], energy_tol=plan["energy_tol"],
-        one_grain=dict(
-            restitution=g["restitution"], rho_paper=g["rho_paper"],
-            phi_d_full_deg=g["phi_d_full_deg"], phi_d_rho1_deg=g["phi_d_rho1_deg"],
-            phi_d_rho_paper_deg=g["phi_d_rho_paper_deg"], rho_fit_phi_d=g["rho_fit_phi_d"],
-            table=[dict(phi_deg=float(p), v_full=_f(a), v_rho1=_f(b), v_rho_paper=_f(c),
-                        rho_fit_velocity=_f(d))
-                   for p, a, b, c, d in zip(g["phi_deg"], g["v_full"], g["v_rho1"],
-                                            g["v_rho_paper"], g["rho_fit_velocity"])],
-            simulated=dict(phi_deg=sim["phis"], v_sim=v_sim1.tolist(), v_exact=v_ex1.tolist(),
-                           t_transient=sim["t"], t_average=sim["t"])),
-        piles={})
-    arrays = {f"n1_{k}": np.asarray(v, float) for k, v in g.items() if np.ndim(v) == 1}
-
-    # ---- N > 1: both models, same seeds
-    rho_paper = g["rho_paper"]
-    for N, spec in plan["piles"].items():
-        run = RunSpec(dt=plan["dt"], t_transient=spec["t_tr"], t_average=spec["t_av"], batches=4,
-                      seed=seed)
-        p = Params.from_degrees(N=N, phi=20.0, phi_s=phi_s_deg, J=J)
-        t0 = time.perf_counter()
-        rf, wf, cf = full.sweep_full(p, spec["phis"], run, energy_tol=plan["energy_tol"])
-        say(f"N = {N}: full model {wf:.0f} s (+{cf:.0f} s compile)")
-        models = {"full": rf}
-        run7 = RunSpec(dt=plan["dt"], t_transient=spec["t7"], t_average=spec["t7"], batches=4,
-                       seed=seed)
-        for name, rho in (("rho1", 1.0), ("rho_paper", rho_paper)):
-            rs, ws, cs = drivers.sweep(p.replace(rho=rho), spec["phis"], run7)
-            models[name] = rs
-            say(f"N = {N}: Eq. (7) {name} {ws:.1f} s (+{cs:.0f} s compile)")
-        entry = dict(phis_deg=spec["phis"], t_transient=spec["t_tr"], t_average=spec["t_av"],
-                     t_transient_eq7=spec["t7"], t_average_eq7=spec["t7"],
-                     wall_full_s=wf)
-        for name, rs in models.items():
-            H = np.array([r["H_b"] for r in rs])
-            vN = np.array([r["v_mean"][-1] for r in rs])
-            Gs = np.array([r["Gamma_s"] for r in rs])
-            prof = np.stack([np.asarray(r["v_mean"], float) for r in rs])
-            phi_c, alpha = fit_phi_c(spec["phis"], H, N)
-            entry[name] = dict(H_b=H.tolist(), v_top=vN.tolist(), Gamma_s=Gs.tolist(),
-                               phi_d_deg=estimate_phi_d(spec["phis"], vN), phi_c_fit_deg=phi_c,
-                               alpha=alpha, phi_half_deg=half_depth_angle(spec["phis"], H, N))
-            arrays[f"N{N}_{name}_H_b"] = H
-            arrays[f"N{N}_{name}_profiles"] = prof
-            if name == "full":
-                js = [r.to_json() for r in rs]
-                entry[name].update(
-                    shocks=[j["shocks"] for j in js],
-                    shock_dissipated=[j["shock_dissipated"] for j in js],
-                    min_shock_loss=min(j["min_shock_loss"] for j in js),
-                    max_energy_drift_between_shocks=max(j["max_energy_drift_between_shocks"]
-                                                        for j in js),
-                    sub_steps_per_step=[j["sub_steps"] / max(j["steps"], 1) for j in js])
-        arrays[f"N{N}_phis"] = np.asarray(spec["phis"], float)
-        summary["piles"][str(N)] = entry
-        say(f"N = {N}: H_b full {np.round(entry['full']['H_b'], 2).tolist()}")
-        say(f"        H_b rho=1 {np.round(entry['rho1']['H_b'], 2).tolist()}")
-        say(f"        H_b rho=sin^2/phi_s {np.round(entry['rho_paper']['H_b'], 2).tolist()}")
-    summary["wall_s"] = time.perf_counter() - t_start
-
-    np.savez(out / "compare_full.npz", **arrays)
-    (out / "compare_full.json").write_text(json.dumps(summary, indent=1, default=_f))
-    _figure(summary, arrays, plan, out / "compare_full.png")
-    say(f"wrote {out}/compare_full.png, .npz, .json ({summary['wall_s']:.0f} s)")
+    arrays, table, nums = figure_data(spec, phi_s_deg=phi_s_deg, J=J, seed=seed, say=say)
+    nums["one_grain"]["simulated"] = dict(phi_deg=sim["phis"], v_sim=v_sim1.tolist(),
+                                          v_exact=v_ex1.tolist(), t_transient=sim["t"],
+                                          t_average=sim["t"])
+    wall = time.perf_counter() - t_start
+    meta = dict(figure="full_compare", title=R.TITLES["full_compare"], mode=spec_mode(quick),
+                command=cmd, method="stickslip (Eq. (7)) / event-driven (full)",
+                precision="float64", dt=spec["dt"], seed=seed, phi_s_deg=phi_s_deg, J=J,
+                numbers=nums, settings=dict(_jsonable_plan(spec)), wall_s=wall,
+                versions=R.versions(), git=R.git_revision())
+    png = R.write_figure(out, "full_compare", arrays, R._pad(table), meta)
+    summary = dict(command=cmd, phi_s_deg=phi_s_deg, J=J, seed=seed, wall_s=wall, **nums)
+    (out / "compare_full.json").write_text(json.dumps(R._jsonable(summary), indent=1))
+    say(f"wrote {png} and {out / 'compare_full.json'} ({wall:.0f} s)")
     return summary
+
+
+def renumber(out: str | Path) -> dict:
+    """Recompute the numbers (phi_d brackets, phi_half, fits) of ``out/full_compare`` from its
+    data alone (no simulation) and rewrite its meta.json, PNG and ``out/compare_full.json``."""
+    from . import reproduce as R
+    out = Path(out)
+    _, arrays, meta = R.load_figure(out / "full_compare")
+    for N in np.asarray(arrays["Ns"]).tolist():
+        d = meta["numbers"]["piles"][str(N)]
+        for name in ("full", "rho1", "rho_paper"):
+            if f"N{N}_{name}_H_b" not in arrays:
+                continue
+            r = {k: arrays[f"N{N}_{name}_{k}"] for k in ("H_b", "H_b_err", "flowing")}
+            d[name].update(pile_numbers(arrays[f"N{N}_phis"], r, int(N)))
+    R._write_data(out / "full_compare", arrays, meta)
+    R.redraw(out / "full_compare")
+    js = out / "compare_full.json"
+    summary = json.loads(js.read_text()) if js.is_file() else {}
+    summary["piles"] = meta["numbers"]["piles"]
+    js.write_text(json.dumps(R._jsonable(summary), indent=1))
+    return summary
+
+
+def spec_mode(quick: bool) -> str:
+    return "quick" if quick else "full"
+
+
+def _jsonable_plan(spec):
+    return {k: ({str(n): v for n, v in s.items()} if k == "piles" else s) for k, s in spec.items()}
 
 
 def _f(x):
@@ -243,65 +228,164 @@ def _f(x):
     return x if math.isfinite(x) else None
 
 
-def _figure(summary, arrays, plan, path):
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+# ------------------------------------------------------------------ N > 1: staircase protocol
 
-    Ns = list(plan["piles"])
-    fig, axes = plt.subplots(2, 1 + len(Ns), figsize=(4.2 * (1 + len(Ns)), 8.0))
-    ax = axes[0, 0]
-    ph = arrays["n1_phi_deg"]
-    ax.plot(ph, arrays["n1_v_full"], "k-", label="full (exact)")
-    ax.plot(ph, arrays["n1_v_rho1"], "b--", label="Eq. (7), rho = 1")
-    ax.plot(ph, arrays["n1_v_rho_paper"], "r:", label="Eq. (7), rho = sin^2/phi_s")
-    s = summary["one_grain"]["simulated"]
-    ax.plot(s["phi_deg"], s["v_sim"], "ko", ms=4, label="full (simulated)")
-    ax.set(xlabel="phi (deg)", ylabel="mean velocity, N = 1", title="one grain")
-    ax.legend(fontsize=7)
-    ax = axes[1, 0]
-    ax.plot(ph, arrays["n1_rho_fit_velocity"], "k-", label="rho matching v (N = 1)")
-    ax.axhline(summary["one_grain"]["rho_paper"], color="r", ls=":", label="sin^2(phi_s)/phi_s")
-    ax.axhline(summary["one_grain"]["rho_fit_phi_d"], color="g", ls="--", label="rho matching phi_d")
-    ax.set(xlabel="phi (deg)", ylabel="effective rho", title="effective rho of Eq. (7)")
-    ax.legend(fontsize=7)
-    styles = {"full": ("k", "o-", "full"), "rho1": ("b", "s--", "Eq. (7) rho = 1"),
-              "rho_paper": ("r", "^:", "Eq. (7) rho = sin^2/phi_s")}
-    for j, N in enumerate(Ns, start=1):
-        phis = arrays[f"N{N}_phis"]
-        ax = axes[0, j]
-        for name, (c, fmt, lab) in styles.items():
-            ax.plot(phis, arrays[f"N{N}_{name}_H_b"], fmt, color=c, ms=4, label=lab)
-        ax.axhline(N, color="grey", lw=0.5)
-        ax.set(xlabel="phi (deg)", ylabel="H_b", title=f"N = {N}: flow depth")
-        ax.legend(fontsize=7)
-        ax = axes[1, j]
-        n = np.arange(1, N + 1)
-        shown = sorted({int(np.argmin(np.abs(phis - x))) for x in plan["profile_phis"]})
-        for i in shown:
-            phi = phis[i]
-            for name, (c, fmt, lab) in styles.items():
-                if name == "rho_paper":
-                    continue
-                ax.plot(arrays[f"N{N}_{name}_profiles"][i], n, fmt[1:], color=c, lw=1,
-                        label=lab if i == shown[0] else None)
-                ax.annotate(f"{phi:g}", (arrays[f"N{N}_{name}_profiles"][i][-1], N), fontsize=6, color=c)
-        ax.set(xlabel="v_n", ylabel="layer n",
-               title=f"N = {N}: profiles at {', '.join(f'{phis[i]:g}' for i in shown)} deg")
-        ax.legend(fontsize=7)
-    fig.suptitle(f"full model (Eqs. 3-6) vs Eq. (7): phi_s = {summary['phi_s_deg']:g} deg, J = {summary['J']:g}"
-                 f" -- {summary['command']}", fontsize=9)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+def _flowing_replicas(hops_last):
+    """Per replica: does the pile still move in the last batch (the top grain, i.e. the sum of
+    the net hops of all layers, moved by >= 2 grains)? hops_last (R, N) -> (R,) bool. Counts a
+    rigid block riding on a static pile (the full model's low-angle state) as flowing."""
+    return np.abs(np.asarray(hops_last).sum(-1)) >= 2
+
+
+def phi_d_bracket(phis_deg, flowing):
+    """(last angle at rest, first angle flowing) of a descending staircase: the lowest angle
+    from which the flow survives at every larger angle of the grid, and the grid angle below
+    it (None where the grid does not bracket: everything flows, or nothing)."""
+    phis = np.asarray(phis_deg, float)
+    f = np.asarray(flowing, bool)
+    o = np.argsort(phis)
+    phis, f = phis[o], f[o]
+    if not f[-1]:
+        return None, None
+    i = phis.size - 1
+    while i > 0 and f[i - 1]:
+        i -= 1
+    return (float(phis[i - 1]) if i > 0 else None), float(phis[i])
+
+
+def half_depth_with_error(phis_deg, H, H_err, N):
+    """``half_depth_angle`` of H and its spread from H -+ H_err (half the distance between the
+    crossings of H + err and H - err; None where one of them is not bracketed)."""
+    mid = half_depth_angle(phis_deg, H, N)
+    e = np.nan_to_num(np.asarray(H_err, float), nan=0.0)
+    hi = half_depth_angle(phis_deg, np.asarray(H) + e, N)
+    lo = half_depth_angle(phis_deg, np.asarray(H) - e, N)
+    err = 0.5 * abs(lo - hi) if (hi is not None and lo is not None) else None
+    return mid, err
+
+
+def staircase(model: str, params, phis_deg, run, *, energy_tol=None, bar=None, say=None) -> dict:
+    """One model along a descending staircase in angle (``granjax reproduce``'s protocol):
+    every replica starts randomly (key fold_in(PRNGKey(seed), r), the same start for both
+    models) at the largest angle; each lower angle continues from the end state of the previous
+    one, then runs ``run.t_transient`` and averages over ``run.t_average`` in ``run.batches``
+    batches. ``model``: "full" (``granjax.full.steady_point_full``) or "eq7"
+    (``granjax.ramp.steady_point``, Eq. (7) at ``params.rho``). Returns arrays in the order of
+    ``phis_deg``: H_b, H_b_err, Gamma_s(_err), H_s, v (A, N), v_err, v_top(_err), flowing
+    (A,) (at least half the replicas still moving in the last batch), flowing_replicas (A, R),
+    and for the full model its per-point diagnostics (shocks, min_event_loss, max_drift,
+    budget, sub_steps_per_step, rejected: (A, R))."""
+    from . import full, ramp
+    phis = np.asarray(phis_deg, float)
+    pts, carries = {}, None
+    for phi in sorted(phis.tolist(), reverse=True):
+        p = params.replace(phi=math.radians(phi))
+        t0 = time.perf_counter()
+        if model == "full":
+            pt = full.steady_point_full(p, run, carries=carries, energy_tol=energy_tol, bar=bar)
+        elif model == "eq7":
+            run.check_stable(p)
+            pt = ramp.steady_point(p, run, bar, carries)
+        else:
+            raise ValueError(f"model = {model!r}; choose 'full' or 'eq7'")
+        carries = pt["carries"]
+        pts[phi] = pt
+        if say is not None:
+            say(f"  {model} N = {params.N} {phi:g} deg: H_b = {pt['H_b']:.2f} +- "
+                f"{pt['H_b_err']:.2g}, v_N = {pt['v_mean'][-1]:.3g} "
+                f"({time.perf_counter() - t0:.1f} s)")
+    order = [pts[float(x)] for x in phis]
+    out = {k: np.array([pt[k] for pt in order], float)
+           for k in ("H_b", "H_b_err", "Gamma_s", "Gamma_s_err", "H_s", "Gamma_b")}
+    out["v"] = np.stack([pt["v_mean"] for pt in order])
+    out["v_err"] = np.stack([pt["v_mean_err"] for pt in order])
+    out["v_top"], out["v_top_err"] = out["v"][:, -1], out["v_err"][:, -1]
+    fr = np.stack([_flowing_replicas(pt["hops_batches"][:, -1]) for pt in order])
+    out["flowing_replicas"] = fr
+    out["flowing"] = fr.mean(-1) >= 0.5
+    if model == "full":
+        for k in ("shocks", "min_event_loss", "max_drift", "budget", "sub_steps_per_step",
+                  "rejected"):
+            out[k] = np.stack([np.asarray(pt[k], float) for pt in order])
+    return out
+
+
+def pile_numbers(phis_deg, r: dict, N: int) -> dict:
+    """phi_d bracket, phi_c (H_b = N/2, with its spread) and the guideline fit
+    H_b = alpha sin(phi)/sin(phi_c - phi) (``granjax.reproduce._fit_set``: ``granjax.fits``
+    over the flowing, unsaturated points, errors floored at 5 %) of one staircase."""
+    from .reproduce import _fit_set
+    phis = np.asarray(phis_deg, float)
+    o = np.argsort(phis)  # the helpers below read the grid in increasing angle
+    H, H_err, flowing = (np.asarray(r[k])[o] for k in ("H_b", "H_b_err", "flowing"))
+    rest, flow = phi_d_bracket(phis[o], flowing)
+    half, half_err = half_depth_with_error(phis[o], H, H_err, N)
+    use_sorted, fit = _fit_set(phis[o], H, H_err, flowing, N)
+    use = np.zeros(phis.size, bool)
+    use[o] = use_sorted
+    if fit is not None and fit.get("at_bound"):
+        fit = dict(fit, note="phi_c at the search bound: no divergence resolved")
+    return dict(phi_d_rest_deg=rest, phi_d_flow_deg=flow,
+                phi_d_deg=None if rest is None or flow is None else 0.5 * (rest + flow),
+                phi_half_deg=half, phi_half_err_deg=half_err, fit=fit,
+                fit_used=np.asarray(use, bool).tolist())
+
+
+def compare_piles(Ns_spec: dict, *, phi_s_deg=40.0, J=0.5, dt=0.01, seed=0, energy_tol=1e-10,
+                  rho_paper=None, bar=None, say=None) -> tuple[dict, dict]:
+    """Both models along the same descending staircase for each N of ``Ns_spec``
+    ({N: dict(phis, t_transient, t_average, replicas, batches)}): the full model, Eq. (7) at
+    rho = 1 and (if ``rho_paper``) at rho = rho_paper. Returns (arrays, numbers): arrays
+    ``N{N}_phis`` and ``N{N}_{full,rho1,rho_paper}_{H_b,H_b_err,v,v_err,Gamma_s,...}``;
+    numbers per N and model: ``pile_numbers`` plus wall seconds and the full model's
+    conservation diagnostics (largest drift, budget, smallest event loss, sub-steps)."""
+    from .params import Params, RunSpec
+    arrays, nums = {}, {}
+    for N, s in Ns_spec.items():
+        N = int(N)
+        run = RunSpec(dt=dt, t_transient=s["t_transient"], t_average=s["t_average"],
+                      replicas=s["replicas"], batches=s["batches"], seed=seed)
+        p = Params.from_degrees(N=N, phi=float(max(s["phis"])), phi_s=phi_s_deg, J=J)
+        models = [("full", "full", p), ("rho1", "eq7", p.replace(rho=1.0))]
+        if rho_paper is not None:
+            models.append(("rho_paper", "eq7", p.replace(rho=float(rho_paper))))
+        phis = np.asarray(s["phis"], float)
+        arrays[f"N{N}_phis"] = phis
+        nums[str(N)] = dict(settings=dict(s, phis=phis.tolist(), dt=dt, seed=seed,
+                                          energy_tol=energy_tol, protocol="descending"))
+        for name, kind, pp in models:
+            t0 = time.perf_counter()
+            r = staircase(kind, pp, phis, run, energy_tol=energy_tol, bar=bar, say=say)
+            wall = time.perf_counter() - t0
+            for k, v in r.items():
+                arrays[f"N{N}_{name}_{k}"] = np.asarray(v)
+            n = pile_numbers(phis, r, N)
+            n.update(wall_s=wall, rho=None if kind == "full" else float(pp.rho),
+                     pile_time_units=len(phis) * s["replicas"] * (s["t_transient"] + s["t_average"]))
+            if kind == "full":
+                n.update(max_energy_drift_between_shocks=float(np.max(r["max_drift"])),
+                         max_abs_budget=float(np.max(np.abs(r["budget"]))),
+                         min_event_loss=float(np.min(r["min_event_loss"])),
+                         sub_steps_per_step=[float(np.min(r["sub_steps_per_step"])),
+                                             float(np.max(r["sub_steps_per_step"]))])
+            nums[str(N)][name] = n
+            if say is not None:
+                say(f"N = {N} {name}: {wall:.0f} s; phi_d in ({n['phi_d_rest_deg']}, "
+                    f"{n['phi_d_flow_deg']}], phi_half {n['phi_half_deg']}")
+    return arrays, nums
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m granjax.compare_full", description=__doc__.split("\n\n")[0])
-    ap.add_argument("--quick", action="store_true", help="short runs (a few minutes)")
+    ap.add_argument("--quick", action="store_true", help="N = 10 only, short runs (about 25 s)")
     ap.add_argument("--out", default="compare_full_out", help="output folder")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--renumber", action="store_true",
+                    help="recompute the numbers of --out from its data (no simulation)")
     a = ap.parse_args(argv)
+    if a.renumber:
+        renumber(a.out)
+        return 0
     compare(quick=a.quick, out=a.out, seed=a.seed)
     return 0
 

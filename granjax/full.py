@@ -76,12 +76,13 @@ from .system import System, make_system
 __all__ = [
     "depth", "inertia", "cross_inertia", "inertial_force", "force", "printed_eq5_force",
     "kinetic_energy", "energy", "energy_scale", "acceleration", "shock", "release_by_impulse",
-    "project_rest",
+    "project_rest", "cross_matvec", "inertia_matvec",
     "positions", "cartesian_velocities", "spins", "subchain_angular_momenta",
     "restitution", "one_grain_full_mean_velocity", "one_grain_full_period",
     "one_grain_full_entry_speed", "one_grain_full_threshold",
 "FullState", "init_state", "advance", "run_full",
     "run_full_batch", "simulate_full", "sweep_full", "FullResult", "dt_limit_full",
+    "steady_point_full", "initial_arrays",
 ]
 
 _BIG = 1e30  # "no bound" for the one-sided slip tests
@@ -113,12 +114,31 @@ def inertia(theta, J) -> jax.Array:
     return cross_inertia(theta, theta, J)
 
 
+def _depth_matvec(u) -> jax.Array:
+    """alpha u = L^T L u in O(N) (a cumulative sum, then a reversed one)."""
+    return model._revcumsum(jnp.cumsum(u, -1))
+
+
+def cross_matvec(theta_rows, theta_cols, v, J) -> jax.Array:
+    """X(rows, cols) v = ``cross_inertia(theta_rows, theta_cols, J) @ v`` in O(N), without
+    forming the matrix: X = C_r alpha C_c + S_r alpha S_c + J D alpha D (C = diag(cos),
+    S = diag(sin), D = diag((-1)^n))."""
+    D = model.alternating(v.shape[-1], v.dtype)
+    return (jnp.cos(theta_rows) * _depth_matvec(jnp.cos(theta_cols) * v)
+            + jnp.sin(theta_rows) * _depth_matvec(jnp.sin(theta_cols) * v)
+            + J * D * _depth_matvec(D * v))
+
+
+def inertia_matvec(theta, v, J) -> jax.Array:
+    """M(theta) v in O(N) (``inertia(theta, J) @ v`` without the matrix)."""
+    return cross_matvec(theta, theta, v, J)
+
+
 def inertial_force(theta, omega) -> jax.Array:
-    """sum_i alpha_in sin(theta_i - theta_n) theta'_i^2 (from the Lagrangian of Eq. (3))."""
-    N, dtype = theta.shape[-1], theta.dtype
-    a = depth(N, dtype)
+    """sum_i alpha_in sin(theta_i - theta_n) theta'_i^2 (from the Lagrangian of Eq. (3)), in
+    O(N)."""
     c, s, w2 = jnp.cos(theta), jnp.sin(theta), omega * omega
-    return c * (a @ (s * w2)) - s * (a @ (c * w2))
+    return c * _depth_matvec(s * w2) - s * _depth_matvec(c * w2)
 
 
 def force(theta, omega, phi) -> jax.Array:
@@ -139,8 +159,11 @@ def printed_eq5_force(theta, omega, phi) -> jax.Array:
 
 
 def kinetic_energy(theta, omega, J):
-    """T = 1/2 theta'^T M(theta) theta' (Eq. (3)) = translation + spin of the whole chain."""
-    return 0.5 * omega @ (inertia(theta, J) @ omega)
+    """T = 1/2 theta'^T M(theta) theta' (Eq. (3)) = translation + spin of the whole chain:
+    1/2 (|L C theta'|^2 + |L S theta'|^2 + J |L D theta'|^2) (M = A^T A), in O(N)."""
+    D = model.alternating(omega.shape[-1], omega.dtype)
+    sq = lambda u: jnp.sum(jnp.cumsum(u, -1) ** 2, -1)
+    return 0.5 * (sq(jnp.cos(theta) * omega) + sq(jnp.sin(theta) * omega) + J * sq(D * omega))
 
 
 def energy(theta, omega, k, phi, phi_s, J):
@@ -177,8 +200,8 @@ def reactions(theta, omega, acc, held, phi, phi_s, J):
     W = model.weights(theta.shape[-1], theta.dtype)
     th_old = jnp.where(held, -phi_s, theta)
     th_new = jnp.where(held, phi_s, theta)
-    r_old = (inertia(th_old, J) @ acc - inertial_force(th_old, omega)) / W
-    r_new = (inertia(th_new, J) @ acc - inertial_force(th_new, omega)) / W
+    r_old = (inertia_matvec(th_old, acc, J) - inertial_force(th_old, omega)) / W
+    r_new = (inertia_matvec(th_new, acc, J) - inertial_force(th_new, omega)) / W
     return jnp.where(held, r_old, 0.0), jnp.where(held, r_new, 0.0)
 
 
@@ -191,7 +214,7 @@ def shock(theta_pre, omega_pre, e, held, J):
     T- - T+ >= 0."""
     m = e > 0
     theta_post = jnp.where(m, -theta_pre, theta_pre)
-    p = cross_inertia(theta_post, theta_pre, J) @ omega_pre
+    p = cross_matvec(theta_post, theta_pre, omega_pre, J)
     omega_post = _masked_solve(inertia(theta_post, J), p, held)
     loss = kinetic_energy(theta_pre, omega_pre, J) - kinetic_energy(theta_post, omega_post, J)
     dk = jnp.where(_pick(theta_pre, e) < 0, 1.0, -1.0) * e
@@ -216,8 +239,8 @@ def release_by_impulse(theta_pre, omega_pre, theta_post, omega_post, held, J, ph
     def kicks(thp, omp, hl):
         def d(lab):
             th = jnp.where(hl, lab, thp)
-            return cross_inertia(th, theta_pre, J) @ omega_pre - inertia(th, J) @ omp
-        scale = 1e-12 * (1.0 + jnp.max(jnp.abs(inertia(thp, J) @ omp)))
+            return cross_matvec(th, theta_pre, omega_pre, J) - inertia_matvec(th, omp, J)
+        scale = 1e-12 * (1.0 + jnp.max(jnp.abs(inertia_matvec(thp, omp, J))))
         fwd = jnp.where(hl, -d(phi_s), -jnp.inf)
         bwd = jnp.where(hl, d(-phi_s), -jnp.inf)
         return jnp.maximum(fwd, bwd), fwd >= bwd, scale
@@ -236,7 +259,7 @@ def release_by_impulse(theta_pre, omega_pre, theta_post, omega_post, held, J, ph
         thp = jnp.where(m, jnp.where(go_fwd, phi_s, -phi_s), thp)
         dk = dk + e * jnp.where(go_fwd, 1.0, 0.0)
         hl = hl & ~m
-        omp = _masked_solve(inertia(thp, J), cross_inertia(thp, theta_pre, J) @ omega_pre, hl)
+        omp = _masked_solve(inertia(thp, J), cross_matvec(thp, theta_pre, omega_pre, J), hl)
         return thp, omp, hl, dk, i + 1
 
     init = (theta_post, omega_post, held, jnp.zeros(N, dtype), jnp.array(0))
@@ -247,9 +270,8 @@ def release_by_impulse(theta_pre, omega_pre, theta_post, omega_post, held, J, ph
 def project_rest(theta, omega, held, J):
     """Project theta' onto theta'_H = 0 (held set ``held``) in the metric M(theta): the
     velocities of a plastic catch. Returns (omega, energy removed >= 0)."""
-    M = inertia(theta, J)
-    new = _masked_solve(M, M @ omega, held)
-    loss = 0.5 * omega @ (M @ omega) - 0.5 * new @ (M @ new)
+    new = _masked_solve(inertia(theta, J), inertia_matvec(theta, omega, J), held)
+    loss = kinetic_energy(theta, omega, J) - kinetic_energy(theta, new, J)
     return new, loss
 
 
@@ -591,6 +613,13 @@ def _iterate(sys: System, st: FullState, dt, v_catch, theta_catch, loop_kind,
 
 def init_state(sys: System, theta, omega, held, loop_kind: str = "lax") -> FullState:
     """State at t = 0 (held layers at -phi_s with zero velocity), settled."""
+    s = _unsettled(sys, theta, omega, held)
+    s = _settle(sys, s, loop_kind)
+    return eqx.tree_at(lambda x: x.e_seg, s, _E(sys, s.theta, s.omega, s.k))
+
+
+def _unsettled(sys: System, theta, omega, held) -> FullState:
+    """The state at t = 0 before ``_settle`` (which computes acc, r_old, r_new)."""
     dtype = theta.dtype
     z, iz = jnp.zeros((), dtype), jnp.zeros((), jnp.int32)
     zN = jnp.zeros(sys.N, dtype)
@@ -600,8 +629,21 @@ def init_state(sys: System, theta, omega, held, loop_kind: str = "lax") -> FullS
                   catch_loss=z, min_loss=jnp.asarray(jnp.inf, dtype), e_seg=z, max_drift=z,
                   n_shocks=iz, n_catches=iz, n_slips=iz, n_iter=iz, n_rejected=iz,
                   h_cap=jnp.asarray(jnp.inf, dtype), stalled=iz)
-    s = _settle(sys, s, loop_kind)
-    return eqx.tree_at(lambda x: x.e_seg, s, _E(sys, s.theta, s.omega, s.k))
+    return s
+
+
+def initial_arrays(sys: System, key, run: RunSpec):
+    """(theta, omega, held) of ``drivers.initial_state`` (the start of ``granjax.simulate``:
+    the same random numbers for the same key; ``random``: theta_n ~ U(-phi_s, phi_s),
+    theta'_n ~ -omega0 U(0, 1); ``rest``: every layer held at -phi_s), without building the
+    core's state (its settle and inverse would only add compilation)."""
+    N, dtype = sys.N, jnp.result_type(float)
+    if run.start == "random":
+        k1, k2 = jax.random.split(key)
+        theta = jax.random.uniform(k1, (N,), dtype, -1.0, 1.0) * sys.phi_s
+        omega = -run.omega0 * jax.random.uniform(k2, (N,), dtype)
+        return theta, omega, jnp.zeros(N, bool)
+    return -sys.phi_s * jnp.ones(N, dtype), jnp.zeros(N, dtype), jnp.ones(N, bool)
 
 
 ENERGY_TOL = 1e-12
@@ -635,8 +677,7 @@ class _Carry(eqx.Module):
 
 def _start(sys: System, key, run: RunSpec) -> _Carry:
     # the same initial condition as granjax.simulate (same seed -> same start)
-    ps = drivers.initial_state(sys, key, run)
-    st = init_state(sys, ps.theta, ps.omega, ps.held)
+    st = init_state(sys, *initial_arrays(sys, key, run))
     e = _E(sys, st.theta, st.omega, st.k)
     return _Carry(st=st, e0=e, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype),
                   bad=jnp.array(False))
@@ -653,9 +694,12 @@ def _chunk(sys: System, c: _Carry, n, run: RunSpec, energy_tol) -> _Carry:
 
 
 def _advance(sys: System, c: _Carry, n_steps, run: RunSpec, energy_tol=None) -> _Carry:
+    """``n_steps`` grid steps in chunks of ``run.chunk`` and a last one of the remainder (the
+    energy and blow-up checks after each). One traced chunk length: the integrator appears
+    once in the compiled program (a separate remainder call doubled its compile time)."""
     full, rem = n_steps // run.chunk, n_steps % run.chunk
-    c = lax.fori_loop(0, full, lambda i, cc: _chunk(sys, cc, run.chunk, run, energy_tol), c)
-    return _chunk(sys, c, rem, run, energy_tol)
+    body = lambda i, cc: _chunk(sys, cc, jnp.where(i < full, run.chunk, rem), run, energy_tol)
+    return lax.fori_loop(0, full + 1, body, c)
 
 
 def _outputs(c: _Carry, marks, k0) -> dict:
@@ -733,11 +777,14 @@ def _check(params: Params, run: RunSpec):
 def run_full_batch(params: Params, run: RunSpec, *, progress: bool | None = None,
                    label: str = "full", energy_tol: float | None = None):
     """Every parameter set of a batched ``Params`` (leaves of shape (A,)) times
-    ``run.replicas``, one vmapped computation (as ``granjax.drivers.run_batch``)."""
+    ``run.replicas``, one vmapped computation (as ``granjax.drivers.run_batch``); a batch of
+    one pile (A R = 1) runs unbatched (cheaper: docs/full_model.md section 7)."""
     _check(params, run)
     A = int(np.size(np.asarray(params.phi)))
     R = run.replicas
     flat = drivers._batch_params(params, A, R)
+    # phi always batched: A angles x R replicas and A' x R' with A R = A' R' share one program
+    flat = eqx.tree_at(lambda q: q.phi, flat, jnp.broadcast_to(jnp.asarray(flat.phi), (A * R,)))
     base = jax.random.PRNGKey(run.seed)
     keys = jnp.stack([jax.random.fold_in(base, r) for r in range(R)] * A)
     n_tr = run.n_steps(run.t_transient)
@@ -748,9 +795,22 @@ def run_full_batch(params: Params, run: RunSpec, *, progress: bool | None = None
     static, dyn = drivers._split_run(run)
 
     t0 = time.perf_counter()
-    carry = _start_batch(flat, keys, static, dyn)
-    carry = _advance_batch(flat, carry, jnp.asarray(0), static, dyn, energy_tol)
-    jax.block_until_ready(_marks_batch(flat, carry))
+    if A * R == 1:
+        # one pile: run it without vmap (a vmapped event branch runs at every sub-step;
+        # unbatched it runs only at events: 3-4x cheaper, docs/full_model.md section 7)
+        one = _traced(jax.tree_util.tree_map(lambda x: x[0] if jnp.ndim(x) else x, flat))
+        lead = lambda c: jax.tree_util.tree_map(lambda x: x[None], c)
+        first = lambda c: jax.tree_util.tree_map(lambda x: x[0], c)
+        start_b = lambda: lead(_start_one(one, keys[0], static, dyn))
+        advance_b = lambda c, n: lead(_advance_one(one, first(c), n, static, dyn, energy_tol))
+        marks_b = lambda c: model.displacement(c.st.theta, c.st.k, one.phi_s)
+    else:
+        start_b = lambda: _start_batch(flat, keys, static, dyn)
+        advance_b = lambda c, n: _advance_batch(flat, c, n, static, dyn, energy_tol)
+        marks_b = lambda c: _marks_batch(flat, c)
+    carry = start_b()
+    carry = advance_b(carry, jnp.asarray(0))
+    jax.block_until_ready(marks_b(carry))
     compile_s = time.perf_counter() - t0
 
     bar = drivers._Progress(total, label, show)
@@ -760,7 +820,7 @@ def run_full_batch(params: Params, run: RunSpec, *, progress: bool | None = None
     def go(c, n):
         while n > 0:
             m = min(piece, n)
-            c = _advance_batch(flat, c, jnp.asarray(m), static, dyn, energy_tol)
+            c = advance_b(c, jnp.asarray(m))
             jax.block_until_ready(c.e_prev)
             bar.update(m)
             _raise_if_bad(c, params, run)
@@ -769,10 +829,10 @@ def run_full_batch(params: Params, run: RunSpec, *, progress: bool | None = None
 
     try:
         carry = go(carry, n_tr)
-        marks, k0 = [_marks_batch(flat, carry)], carry.st.k
+        marks, k0 = [marks_b(carry)], carry.st.k
         for nb in lengths:
             carry = go(carry, nb)
-            marks.append(_marks_batch(flat, carry))
+            marks.append(marks_b(carry))
         jax.block_until_ready(marks)
     finally:
         bar.close()
@@ -792,6 +852,128 @@ def _raise_if_bad(carry: _Carry, params: Params, run: RunSpec):
                 else f"stalled (more than {MAX_ITER_PER_STEP} events per step); use a smaller "
                      "--dt or larger --v-catch / --theta-catch")
         raise SimulationError(f"the full-model run (batch member {i}) {what}, near t = {t:g}")
+
+
+# ---------------------------------------------------------------- one pile at a time
+
+@eqx.filter_jit
+def _start_one(params: Params, key, static, dyn) -> _Carry:
+    run = drivers._traced_run(static, dyn)
+    return _start(make_system(params, dtype=jnp.result_type(float)), key, run)
+
+
+@eqx.filter_jit
+def _fresh_one(params: Params, key, static, dyn) -> _Carry:
+    """The start of ``_start_one`` before settling: ``_rebase_one`` settles it (one compiled
+    settle instead of two)."""
+    run = drivers._traced_run(static, dyn)
+    sys = make_system(params, dtype=jnp.result_type(float))
+    st = _unsettled(sys, *initial_arrays(sys, key, run))
+    z = jnp.zeros((), st.t.dtype)
+    return _Carry(st=st, e0=z, e_prev=z, max_rise=z, bad=jnp.array(False))
+
+
+@eqx.filter_jit
+def _advance_one(params: Params, carry: _Carry, n_steps, static, dyn, energy_tol) -> _Carry:
+    run = drivers._traced_run(static, dyn)
+    return _advance(make_system(params, dtype=jnp.result_type(float)), carry, n_steps, run,
+                    energy_tol)
+
+
+@eqx.filter_jit
+def _rebase_one(params: Params, carry: _Carry) -> _Carry:
+    """Continue ``carry`` at the angle of ``params``: the held set settled again under the new
+    trap bounds (a held layer the new angle no longer holds slips), the energy (which depends
+    on phi) re-referenced, the per-point counters and extrema reset."""
+    sys = make_system(params, dtype=jnp.result_type(float))
+    st = _settle(sys, carry.st, "lax")
+    e = _E(sys, st.theta, st.omega, st.k)
+    z, iz = jnp.zeros_like(st.dissipated), jnp.zeros_like(st.n_shocks)
+    st = eqx.tree_at(lambda s: (s.dissipated, s.catch_loss, s.min_loss, s.e_seg, s.max_drift,
+                                s.n_shocks, s.n_catches, s.n_slips, s.n_iter, s.n_rejected),
+                     st, (z, z, jnp.full_like(z, jnp.inf), e, z, iz, iz, iz, iz, iz))
+    return _Carry(st=st, e0=e, e_prev=e, max_rise=jnp.full_like(e, -jnp.inf), bad=carry.bad)
+
+
+def _traced(params: Params) -> Params:
+    """Float leaves as arrays (a Python float would be static under ``filter_jit``: one
+    compilation per angle)."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, jnp.result_type(float)), params)
+
+
+def steady_point_full(params: Params, run: RunSpec, *, carries: list | None = None,
+                      energy_tol: float | None = None, bar=None) -> dict:
+    """``run.replicas`` replicas of the full model at the fixed angle ``params.phi``, one pile
+    at a time (no ``vmap``: on a CPU a vmapped event branch runs for every member at every
+    sub-step; one pile at a time the event code runs only at events, measured 3.2-3.4x cheaper
+    per time unit, docs/full_model.md section 7): ``run.t_transient``, then
+    ``drivers.batch_lengths(run)`` batches. Replica r starts from
+    ``drivers.initial_state`` with key ``fold_in(PRNGKey(run.seed), r)`` (the start of
+    ``granjax.simulate`` and ``granjax.ramp.steady``), or continues from ``carries[r]`` (a
+    descending staircase: the previous angle's end state, settled again under the new bounds).
+
+    Returns the statistics of ``observables.summarize`` (replica-mean profile ``v_mean``,
+    H_b, Gamma_s, ... with standard errors over replicas), plus ``hops_batches`` (R, B, N) net
+    hops per batch, ``held_end`` (R, N), ``carries`` (the final states) and per replica
+    ``shocks``, ``catches``, ``slips``, ``dissipated``, ``budget`` (E_start - E_end -
+    dissipated, relative to ``energy_scale(N)``), ``min_event_loss``, ``max_drift`` (relative),
+    ``sub_steps_per_step``, ``rejected``."""
+    from .observables import summarize
+    if np.ndim(params.phi) != 0:
+        raise ValueError("steady_point_full takes one parameter set (scalar phi)")
+    _check(params, run)
+    if carries is not None and len(carries) != run.replicas:
+        raise ValueError(f"carries has {len(carries)} states for run.replicas = {run.replicas}")
+    static, dyn = drivers._split_run(run)
+    tp = _traced(params)
+    scale = energy_scale(params.N)
+    piece = max(run.chunk * 10, 1)
+    base = jax.random.PRNGKey(run.seed)
+
+    def go(c, n):
+        while n > 0:
+            m = min(piece, n)
+            c = _advance_one(tp, c, jnp.asarray(m), static, dyn, energy_tol)
+            jax.block_until_ready(c.e_prev)
+            if bar is not None:
+                bar.update(m)
+            _raise_if_bad(jax.tree_util.tree_map(lambda x: x[None], c), params, run)
+            n -= m
+        return c
+
+    marks, hops, held_end, ends, diag = [], [], [], [], []
+    for r in range(run.replicas):
+        c = (_fresh_one(tp, jax.random.fold_in(base, r), static, dyn) if carries is None
+             else carries[r])
+        c = _rebase_one(tp, c)
+        c = go(c, run.n_steps(run.t_transient))
+        c = _rebase_one(tp, c)  # diagnostics of the averaging window only
+        m = [np.asarray(model.displacement(c.st.theta, c.st.k, params.phi_s))]
+        k_prev, h = np.asarray(c.st.k), []
+        for nb in drivers.batch_lengths(run):
+            c = go(c, nb)
+            m.append(np.asarray(model.displacement(c.st.theta, c.st.k, params.phi_s)))
+            h.append(np.asarray(c.st.k) - k_prev)
+            k_prev = np.asarray(c.st.k)
+        st = c.st
+        steps = max(run.n_steps(run.t_average), 1)
+        diag.append(dict(
+            shocks=int(st.n_shocks), catches=int(st.n_catches), slips=int(st.n_slips),
+            dissipated=float(st.dissipated),
+            budget=float(c.e0 - c.e_prev - st.dissipated) / scale,
+            min_event_loss=float(st.min_loss), max_drift=float(st.max_drift) / scale,
+            sub_steps_per_step=int(st.n_iter) / steps, rejected=int(st.n_rejected)))
+        marks.append(np.stack(m))
+        hops.append(np.stack(h))
+        held_end.append(np.asarray(st.held))
+        ends.append(c)
+    durs = np.array(drivers.batch_lengths(run), float) * run.dt
+    out = summarize(np.stack(marks), durs)
+    out.update(hops_batches=np.stack(hops), held_end=np.stack(held_end), carries=ends,
+               durations=durs)
+    for k in diag[0]:
+        out[k] = np.array([d[k] for d in diag])
+    return out
 
 
 class FullResult(Result):

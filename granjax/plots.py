@@ -346,3 +346,75 @@ def _meta(a, meta):
     a1.set_xlabel("incline angle phi [deg] (decreasing ramp)")
     a1.set_title("history: decreasing ramp from 16 deg", fontsize=8)
     return _finish(fig, meta)
+
+
+@_drawer("full_compare")
+def _full_compare(a, meta):
+    """Full model (Eqs. 3-6) vs Eq. (7): N = 1 exactly (velocity, effective rho), then per N the
+    flow depth along the descending staircase (error bars: replicas; shaded: the phi_d bracket
+    of the full model; markers on H_b = N/2: phi_c) and velocity profiles at a few angles."""
+    from .fits import divergence_model
+
+    nums = meta.get("numbers", {})
+    one = nums.get("one_grain", {})
+    piles = nums.get("piles", {})
+    Ns = [int(n) for n in np.asarray(a["Ns"]).tolist()]
+    fig, ax = _new(1 + len(Ns), 2, size=(4.2 * (1 + len(Ns)), 8.0))
+    styles = {"full": ("k", "o", "-", "full model"), "rho1": ("tab:blue", "s", "--", "Eq. (7), rho = 1"),
+              "rho_paper": ("tab:red", "^", ":", "Eq. (7), rho = sin^2(phi_s)/phi_s")}
+    a0, a1 = ax[0][0], ax[1][0]
+    ph = a["n1_phi_deg"]
+    a0.plot(ph, a["n1_v_full"], "k-", label="full (exact)")
+    a0.plot(ph, a["n1_v_rho1"], "--", color="tab:blue", label="Eq. (7), rho = 1")
+    a0.plot(ph, a["n1_v_rho_paper"], ":", color="tab:red", label="Eq. (7), rho = sin^2/phi_s")
+    if one.get("phi_d_full_deg") is not None:
+        a0.axvline(one["phi_d_full_deg"], color="k", lw=0.6, ls="-.",
+                   label=f"phi_d full {one['phi_d_full_deg']:.2f} deg")
+    a0.set(xlabel="incline angle phi [deg]", ylabel="mean velocity [(g d)^1/2]", title="N = 1 (exact)")
+    a0.legend(fontsize=6)
+    a1.plot(ph, a["n1_rho_fit_velocity"], "k-", label="rho of Eq. (7) matching v")
+    if one.get("rho_paper") is not None:
+        a1.axhline(one["rho_paper"], color="tab:red", ls=":", label=f"sin^2(phi_s)/phi_s = {one['rho_paper']:.3f}")
+    if one.get("rho_fit_phi_d") is not None:
+        a1.axhline(one["rho_fit_phi_d"], color="tab:green", ls="--",
+                   label=f"rho matching phi_d: {one['rho_fit_phi_d']:.2f}")
+    a1.set(xlabel="incline angle phi [deg]", ylabel="effective rho", title="N = 1: effective rho of Eq. (7)")
+    a1.legend(fontsize=6)
+    prof_phis = np.asarray(a.get("profile_phis", []), float)
+    for j, N in enumerate(Ns, start=1):
+        phis = np.asarray(a[f"N{N}_phis"], float)
+        top, bot = ax[0][j], ax[1][j]
+        for name, (c, m, ls, lab) in styles.items():
+            if f"N{N}_{name}_H_b" not in a:
+                continue
+            H, e = a[f"N{N}_{name}_H_b"], _err(a[f"N{N}_{name}_H_b_err"])
+            fl = np.asarray(a[f"N{N}_{name}_flowing"], bool)
+            top.errorbar(phis, H, yerr=e, fmt=m, ls=ls, color=c, ms=4, lw=1, label=lab)
+            top.plot(phis[~fl], H[~fl], m, color=c, mfc="white", ms=6)  # at rest at the end
+            d = (piles.get(str(N)) or {}).get(name) or {}
+            if d.get("phi_half_deg") is not None:
+                top.plot([d["phi_half_deg"]], [0.5 * N], "*", color=c, ms=10)
+            fit = d.get("fit")
+            if fit and not fit.get("at_bound"):
+                g = np.linspace(phis.min(), fit["phi_c"] - 0.3, 100)
+                top.plot(g, divergence_model(g, fit["alpha"], fit["phi_c"]), "-", color=c, lw=0.6, alpha=0.6)
+            if name == "full" and d.get("phi_d_rest_deg") is not None and d.get("phi_d_flow_deg") is not None:
+                top.axvspan(d["phi_d_rest_deg"], d["phi_d_flow_deg"], color="0.85", zorder=0,
+                            label="phi_d bracket (full)")
+        top.axhline(N, color="0.6", lw=0.8, ls="--")
+        top.axhline(0.5 * N, color="0.8", lw=0.6, ls=":")
+        top.set_ylim(-0.03 * N, 1.15 * N)
+        top.set(xlabel="incline angle phi [deg]", ylabel="flow depth H_b [d]",
+                title=f"N = {N}: H_b (open: at rest; star: H_b = N/2)")
+        top.legend(fontsize=6)
+        n = np.arange(1, N + 1)
+        shown = sorted({int(np.argmin(np.abs(phis - x))) for x in prof_phis}) if prof_phis.size else []
+        for k, i in enumerate(shown):  # colour: the angle; solid: full model, dashed: Eq. (7)
+            for name, m, ls in (("full", "o", "-"), ("rho1", "s", "--")):
+                v, ve = a[f"N{N}_{name}_v"][i], _err(a[f"N{N}_{name}_v_err"][i])
+                bot.errorbar(v, n, xerr=ve, fmt=m, ls=ls, color=f"C{k}", ms=2.5, lw=0.9,
+                             label=f"{styles[name][3]}, {phis[i]:g} deg")
+        bot.set(xlabel="mean velocity v_n [(g d)^1/2]", ylabel="layer n (1 = bottom)",
+                title=f"N = {N}: profiles (solid: full, dashed: Eq. (7) rho = 1)")
+        bot.legend(fontsize=5)
+    return _finish(fig, meta)

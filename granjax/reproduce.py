@@ -46,7 +46,7 @@ __all__ = ["FIGURES", "config", "Reproduction", "write_figure", "load_figure", "
            "parse_only", "estimate", "classify_top", "moving_block", "STATES"]
 
 FIGURES = ("fig3", "fig4", "fig5", "fig6", "fig7", "fig8", "fig9", "fig10", "fig11",
-           "hysteresis", "metastable")
+           "hysteresis", "metastable", "full_compare")
 
 TITLES = {
     "fig3": "Fig. 3: the pile at 24 deg (one chain, moving layers marked) and its mean velocity profile",
@@ -60,6 +60,8 @@ TITLES = {
     "fig11": "Fig. 11: trapping model vs the no-trap averaged model, viscous and Bagnold shapes",
     "hysteresis": "Sec. III C: hysteresis (decreasing, increasing ramps; start from rest)",
     "metastable": "Footnote [9]: relaxation below ~6.5 deg and the metastable states up to 16 deg",
+    "full_compare": "Full model (Eqs. 3-6) vs Eq. (7): one grain, then H_b, phi_d, phi_c and profiles "
+                    "along the same descending staircase",
 }
 
 # Parameter sets of Figs. 8-10 (reference: rho = 1, phi_s = 40 deg, J = 0.5), with the angle
@@ -103,6 +105,7 @@ def config(quick: bool, dt: float = 0.01, seed: int = 0) -> dict:
             metastable=dict(N=20, phis=_grid(2, 16, 2), t_transient=100, t_average=100,
                             replicas=4, batches=2, ramp_from=16.0, ramp_to=2.0, rate=2e-4,
                             window=20, t_prepare=200),
+            full_compare=_full_compare_cfg(True),
         )
     return dict(
         mode="full", dt=dt, seed=seed,
@@ -117,7 +120,22 @@ def config(quick: bool, dt: float = 0.01, seed: int = 0) -> dict:
         metastable=dict(N=50, phis=_grid(2, 16, 1), t_transient=1000, t_average=1000,
                         replicas=8, batches=4, ramp_from=16.0, ramp_to=2.0, rate=1e-5,
                         window=500, t_prepare=1000),
+        full_compare=_full_compare_cfg(False),
     )
+
+
+def _full_compare_cfg(quick: bool) -> dict:
+    """The ``full_compare`` stage: ``granjax.compare_full.plan`` (quick: N = 10, five angles,
+    2 replicas, 30 + 30 time units; full: N = 10, 20, 50)."""
+    from .compare_full import plan
+    return plan(quick)
+
+
+# Wall seconds per pile time unit of the full model along the staircases of
+# ``python -m granjax.compare_full`` (one pile at a time, dt = 0.01, compile included; shared
+# 2-core box at load average 6-10, 2026-12-13: 238 s / 14400, 405 s / 8100, 415 s / 800 pile
+# time units for N = 10, 20, 50; docs/full_model.md sections 5 and 7). Used by --estimate only.
+FULL_COST_S_PER_TU = {10: 1.65e-2, 20: 5.0e-2, 50: 0.52}
 
 
 # Wall seconds per simulated time unit of one pile (stickslip, dt = 0.01, one pile at a time,
@@ -126,6 +144,12 @@ def config(quick: bool, dt: float = 0.01, seed: int = 0) -> dict:
 # jobs). Used by --estimate only.
 COST_S_PER_TU = {10: 2.8e-4, 20: 5.0e-4, 30: 7.4e-4, 40: 1.05e-3, 50: 1.53e-3}
 COMPILE_S = 7.0
+
+
+def _full_cost(N: int) -> float:
+    """Wall seconds per time unit of one full-model pile (interpolated in log)."""
+    Ns = sorted(FULL_COST_S_PER_TU)
+    return float(np.exp(np.interp(N, Ns, np.log([FULL_COST_S_PER_TU[n] for n in Ns]))))
 
 
 def _cost(N: int) -> float:
@@ -181,6 +205,8 @@ def _stages_for(figs) -> list:
                 add(("set", s))
         if f == "metastable":
             add("metastable")
+        if f == "full_compare":
+            add("full_compare")
     return need
 
 
@@ -216,6 +242,14 @@ def _plan(cfg, stage):
         T = math.radians(s["ramp_from"] - s["ramp_to"]) / s["rate"] + s["t_prepare"]
         return [(s["N"], len(s["phis"]) * s["replicas"] * (s["t_transient"] + s["t_average"]) + T)], \
             f"N = {s['N']}, {len(s['phis'])} angles x {s['replicas']} replicas, one ramp"
+    if stage == "full_compare":  # full-model time units in Eq. (7)-equivalent units (x cost ratio)
+        pieces = []
+        for N, s in cfg["full_compare"]["piles"].items():
+            tu = len(s["phis"]) * s["replicas"] * (s["t_transient"] + s["t_average"])
+            full_tu = tu * _full_cost(int(N)) / _cost(int(N))
+            pieces.append((int(N), 2 * tu + full_tu))
+        return pieces, (f"full model vs Eq. (7), N = {', '.join(str(n) for n in cfg['full_compare']['piles'])}"
+                        ", descending staircases")
     if isinstance(stage, tuple):
         s = cfg["sets"]
         n = len(_set_phis(cfg, stage[1]))
@@ -410,7 +444,8 @@ class Reproduction:
             return self.cache[st]
         t0 = time.perf_counter()
         fn = {"snapshot": self._snapshot, "profiles": self._profiles, "depth_N": self._depth_N,
-              "ramps": self._ramps, "rest": self._rest, "metastable": self._metastable}
+              "ramps": self._ramps, "rest": self._rest, "metastable": self._metastable,
+              "full_compare": self._full_compare}
         res = fn[st]() if isinstance(st, str) else self._set(st[1])
         self.walls[_stage_name(st)] = time.perf_counter() - t0
         self.cache[st] = res
@@ -466,6 +501,20 @@ class Reproduction:
         s = self.cfg["rest"]
         return self._ramp("ramp_rest", s["N"], "rest", phi_from_deg=s["phi_from"],
                           phi_to_deg=s["phi_to"], rate=s["rate"], window=s["window"], t_prepare=0.0)
+
+    def _full_compare(self):
+        """Both models along the same descending staircase (``granjax.compare_full``)."""
+        from .compare_full import figure_data
+        s = self.cfg["full_compare"]
+        steps = sum(len(p["phis"]) * p["replicas"] * 3 * round((p["t_transient"] + p["t_average"]) / self.cfg["dt"])
+                    for p in s["piles"].values())
+        bar = self._bar("full_compare", steps)
+        try:
+            arrays, table, nums = figure_data(dict(s, dt=self.cfg["dt"]), seed=self.cfg["seed"],
+                                              bar=bar)
+        finally:
+            bar.close()
+        return dict(arrays=arrays, table=table, numbers=nums)
 
     def _metastable(self):
         s = self.cfg["metastable"]
@@ -748,6 +797,14 @@ def build(rep: Reproduction, fig: str) -> tuple[dict, dict, dict]:
                     ramp_final_state=frozen, ramp_final_phi_deg=float(rr["phi_deg"][-1]))
         return arrays, _pad(table), dict(numbers=nums, settings=dict(stage=_cfg_echo(cfg["metastable"]),
                                                                        run=r["run"], ramp_run=rr["run"]))
+    if fig == "full_compare":
+        r = rep.stage("full_compare")
+        settings = {k: v for k, v in cfg["full_compare"].items() if k != "piles"}
+        settings["methods"] = dict(full="event-driven (granjax.full.steady_point_full)",
+                                   eq7="stickslip (granjax.ramp.steady_point)",
+                                   protocol="descending staircase, same random starts")
+        settings["piles"] = {str(N): _cfg_echo(p) for N, p in cfg["full_compare"]["piles"].items()}
+        return dict(r["arrays"]), _pad(r["table"]), dict(numbers=r["numbers"], settings=settings)
     raise KeyError(fig)
 
 
@@ -1006,6 +1063,24 @@ def comparison(metas: dict, cmd: str, mode: str) -> str:
         row("metastable states between 6.5 and 16 deg", "4 states",
             "; ".join(f"{k}: {', '.join(v)}" for k, v in (get("metastable", "states_seen") or {}).items()),
             "metastable", f"decreasing ramp froze in: {get('metastable', 'ramp_final_state')}")
+    if "full_compare" in metas:
+        one = get("full_compare", "one_grain") or {}
+        row("one grain: phi_d of the full model (Eqs. 3-6) vs Eq. (7)", "Eq. (7) 'does not change the overall dynamics'",
+            f"full {_fmt(one.get('phi_d_full_deg'), unit=' deg')}, Eq. (7) rho = 1 {_fmt(one.get('phi_d_rho1_deg'), unit=' deg')}",
+            "full_compare", f"restitution of one grain {_fmt(one.get('restitution'))}")
+        row("effective rho ~ sin^2(phi_s)/phi_s (one grain)", _fmt(one.get("rho_paper")),
+            f"rho matching the full model's phi_d: {_fmt(one.get('rho_fit_phi_d'))}", "full_compare",
+            "rho matching the velocity: see the figure (angle dependent)")
+        for N, d in sorted((get("full_compare", "piles") or {}).items(), key=lambda kv: int(kv[0])):
+            f, e = d.get("full", {}), d.get("rho1", {})
+            row(f"N = {N}: phi_d (rest, flow] full vs Eq. (7) rho = 1", "~16 deg (Eq. (7), N = 50)",
+                f"full ({_fmt(f.get('phi_d_rest_deg'))}, {_fmt(f.get('phi_d_flow_deg'))}], "
+                f"Eq. (7) ({_fmt(e.get('phi_d_rest_deg'))}, {_fmt(e.get('phi_d_flow_deg'))}] deg",
+                "full_compare", "descending staircase; n/a: not bracketed by the grid")
+            row(f"N = {N}: phi_c (H_b = N/2) full vs Eq. (7) rho = 1", "no full-model runs",
+                f"full {_fmt(f.get('phi_half_deg'), f.get('phi_half_err_deg'), ' deg')}, "
+                f"Eq. (7) {_fmt(e.get('phi_half_deg'), e.get('phi_half_err_deg'), ' deg')}",
+                "full_compare", "")
     head = [f"# Paper vs granjax ({mode} mode)", "",
             f"Command: `{cmd}`", "",
             "Our numbers come from the accurate stick-slip integrator (float64); the paper used a "
@@ -1038,7 +1113,11 @@ def tiny_config(dt: float = 0.01, seed: int = 0) -> dict:
         depth_N=dict(Ns=(4,), phis=_grid(16, 34, 9), t_transient=5, t_average=10, replicas=1, batches=2),
         sets=dict(N=4, step=6.0, t_transient=5, t_average=10, replicas=1, batches=2),
         metastable=dict(N=4, phis=_grid(4, 16, 6), t_transient=5, t_average=10, replicas=2,
-                        batches=2, ramp_from=16.0, ramp_to=4.0, rate=2e-3, window=10, t_prepare=5))
+                        batches=2, ramp_from=16.0, ramp_to=4.0, rate=2e-3, window=10, t_prepare=5),
+        full_compare=dict(cfg["full_compare"], one_grain=(16.0, 40.0, 24.0),
+                          piles={4: dict(phis=[30.0, 18.0], t_transient=3.0, t_average=4.0,
+                                         replicas=2, batches=2)},
+                          profile_phis=[18.0, 30.0]))
     return cfg
 
 

@@ -50,11 +50,18 @@ def test_inertia_is_AtA_and_equals_K_for_equal_angles():
     assert np.linalg.eigvalsh(M).min() > 0
     K = np.asarray(model.chain_matrix(N, J))
     assert np.abs(np.asarray(full.inertia(jnp.full(N, 0.3), J)) - K).max() <= 1e-13
+    # the O(N) products (no matrix) are the dense ones
+    th2, om = _random_chain(N, 3)
+    assert np.abs(np.asarray(full.inertia_matvec(th, om, J)) - M @ np.asarray(om)).max() <= 1e-13
+    X = np.asarray(full.cross_inertia(th, th2, J))
+    assert np.abs(np.asarray(full.cross_matvec(th, th2, om, J)) - X @ np.asarray(om)).max() <= 1e-13
     # T = 1/2 sum |v_n|^2 + 1/2 (J/4) sum Omega_n^2 (Eqs. (1)-(3))
     th, om = _random_chain(N, 1)
     v, Om = full.cartesian_velocities(th, om), full.spins(om)
     T = 0.5 * float(jnp.sum(v * v)) + 0.125 * J * float(jnp.sum(Om * Om))
     assert abs(T - float(full.kinetic_energy(th, om, J))) <= 1e-13 * T
+    M = np.asarray(full.inertia(th, J))
+    assert abs(0.5 * float(om @ M @ om) - T) <= 1e-13 * T
 
 
 def test_acceleration_is_euler_lagrange_and_printed_eq5_is_not():
@@ -324,8 +331,10 @@ def test_cli_simulate_model_full_json(capsys):
 
     from granjax import cli
 
-    rc = cli.main(["simulate", "--model", "full", "--N", "4", "--phi", "24", "--dt", "0.005",
-                   "--t-transient", "0", "--t-average", "10", "--json"])
+    # N = 6, dt = 0.005 and a batch of two piles: the compiled program of ``random_sweep``
+    # (two angles) is reused when the file runs in order
+    rc = cli.main(["simulate", "--model", "full", "--N", "6", "--phi", "24", "--dt", "0.005",
+                   "--t-transient", "0", "--t-average", "10", "--replicas", "2", "--json"])
     assert rc == 0
     j = json.loads(capsys.readouterr().out)
     for k in ("v_mean", "H_b", "energy_start", "energy_end", "dissipated", "shocks",

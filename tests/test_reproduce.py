@@ -213,3 +213,42 @@ def test_bad_input_exits_2_with_one_line(argv, flag, capsys, tmp_path):
     assert rc == 2
     lines = [l for l in err.splitlines() if l.strip()]
     assert len(lines) == 1 and flag in lines[0], err
+
+
+def test_full_compare_figure_is_physical_and_redraws(tiny, monkeypatch, capsys):
+    # the full model (Eqs. 3-6) against Eq. (7) along the same descending staircase (tiny:
+    # N = 4, 30 -> 18 deg, 2 replicas); N = 1 exact on both sides
+    from granjax import full
+    out, _ = tiny
+    _, a, meta = R.load_figure(out / "full_compare")
+    N = 4
+    piles = meta["numbers"]["piles"][str(N)]
+    for name in ("full", "rho1", "rho_paper"):
+        H, err = a[f"N{N}_{name}_H_b"], a[f"N{N}_{name}_H_b_err"]
+        assert H.shape == (2,) and np.all((H >= 0) & (H <= 4 * N / 3 + 1e-9)), (name, H)  # plug: 4N/3
+        assert np.all(np.isfinite(err))  # 2 replicas: standard errors
+        v = a[f"N{N}_{name}_v"]
+        assert v.shape == (2, N) and np.all(np.isfinite(v))
+        assert a[f"N{N}_{name}_flowing"][0]  # 30 deg, just after the random start: flowing
+        assert piles[name]["phi_d_flow_deg"] is not None
+    # every shock and catch of the full model lost energy; its budget closes per point
+    assert np.min(a[f"N{N}_full_min_event_loss"]) >= -1e-12
+    assert np.max(np.abs(a[f"N{N}_full_budget"])) <= 1e-8
+    assert piles["full"]["max_energy_drift_between_shocks"] <= 1e-8
+    # N = 1: the full model's grain (80 % of its kinetic energy lost per shock) is slower than
+    # Eq. (7)'s near threshold, and its phi_d is higher: the effective rho exceeds sin^2/phi_s
+    one = meta["numbers"]["one_grain"]
+    assert a["n1_v_full"][0] < a["n1_v_rho1"][0] < a["n1_v_rho_paper"][0]
+    assert one["phi_d_full_deg"] == pytest.approx(math.degrees(full.one_grain_full_threshold(
+        math.radians(40.0), 0.5)), rel=1e-12)
+    assert one["phi_d_full_deg"] > one["phi_d_rho1_deg"] and one["rho_fit_phi_d"] > one["rho_paper"]
+    assert "full_compare" in (out / "comparison.md").read_text()
+    # redraws from its data alone
+    _forbid_simulation(monkeypatch, "plot")
+    monkeypatch.setattr(full, "steady_point_full", lambda *a, **k: (_ for _ in ()).throw(
+        AssertionError("plot must not simulate")))
+    png = out / "full_compare" / "full_compare.png"
+    png.unlink()
+    assert cli.main(["plot", str(out / "full_compare")]) == 0
+    assert png.is_file() and png.stat().st_size > 1000
+    capsys.readouterr()
