@@ -222,8 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="fixed step, > 0 and below the RK4 stability limit (default %(default)s)")
     pr.add_argument("--seed", type=int, default=0, help="seed of the random starts (default 0)")
     pr.add_argument("--resume", action="store_true",
-                    help="continue interrupted ramps from DIR/.state (same numbers as an "
-                         "uninterrupted run)")
+                    help="continue interrupted ramps and steady sweeps from DIR/.state "
+                         "(same numbers as an uninterrupted run)")
     pr.add_argument("--refit", action="store_true",
                     help="recompute the fits of Figs. 8-10 and comparison.md from the data "
                          "already in --out DIR; run no simulation")

@@ -173,11 +173,13 @@ def _first_crossing(c, phi_s, free):
 
 
 def _slip_time(r0, r1, lower, upper, eligible):
-    """Earliest tau where a held layer's force leaves [lower, upper] (linear in tau)."""
+    """Earliest tau where a held layer's force leaves [lower, upper] (linear in tau); 0 for
+    an eligible layer whose force is already outside them at the start (by more than
+    ``SLIP_MARGIN``: a layer caught in the previous grid step, kept by the ``fresh`` rule)."""
     def first(v0, v1):
         crosses = (v0 < 0) & (v1 > 0)
         t = jnp.where(crosses, v0 / jnp.where(crosses, v0 - v1, -1.0), 0.0)
-        return jnp.where(eligible & (v1 > 0), t, jnp.inf)
+        return jnp.where(eligible & ((v1 > 0) | (v0 > SLIP_MARGIN)), t, jnp.inf)
     t_up = first(r0 - upper, r1 - upper)
     t_lo = first(lower - r0, lower - r1)
     t = jnp.minimum(t_up, t_lo)
@@ -348,7 +350,12 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
     c = _quintic(st.theta, st.omega, st.acc, th1, om1, a1, h)
     eligible = st.held & ~st.fresh
     maybe_cross, _, _, _ = _crossing_candidates(c, sys.phi_s, ~st.held)
-    maybe_slip = jnp.any(eligible & ((r1 > sys.upper) | (r1 < sys.lower)))
+    # a held layer slips when its force leaves the bounds during the step, or at once when it
+    # is already outside them: a layer caught in the previous grid step and kept by the
+    # ``fresh`` rule (before, it stayed held until some later event's settle, an O(1) delay
+    # that made trajectories converge at first order only: docs/benchmarks/workprec.md)
+    maybe_slip = jnp.any(eligible & ((r1 > sys.upper) | (r1 < sys.lower)
+                                     | (_violation(sys, st.react, eligible) > SLIP_MARGIN)))
 
     def no_event(_):
         return eqx.tree_at(
