@@ -116,11 +116,12 @@ def plan(quick: bool) -> dict:
 
 
 def figure_data(spec: dict, *, phi_s_deg: float = 40.0, J: float = 0.5, seed: int = 0,
-                bar=None, say=None) -> tuple[dict, dict, dict]:
+                bar=None, say=None, checkpoint=None, resume: bool = False) -> tuple[dict, dict, dict]:
     """(arrays, table, numbers) of the ``full_compare`` figure from a ``plan``-like ``spec``:
     the exact N = 1 comparison (``one_grain_table``) and both models along the same descending
     staircase for each N of ``spec["piles"]`` (``compare_piles``). ``granjax reproduce`` and
-    ``compare`` both write it with ``granjax.reproduce.write_figure``."""
+    ``compare`` both write it with ``granjax.reproduce.write_figure``. ``checkpoint``,
+    ``resume``: see ``compare_piles``."""
     phi_s = math.radians(phi_s_deg)
     lo, hi, step = spec["one_grain"]
     g = one_grain_table(phi_s, J, np.arange(lo, hi + 1e-9, step))
@@ -128,7 +129,7 @@ def figure_data(spec: dict, *, phi_s_deg: float = 40.0, J: float = 0.5, seed: in
     piles = {int(N): s for N, s in spec["piles"].items()}
     pa, pn = compare_piles(piles, phi_s_deg=phi_s_deg, J=J, dt=spec["dt"], seed=seed,
                            energy_tol=spec["energy_tol"], rho_paper=g["rho_paper"], bar=bar,
-                           say=say)
+                           say=say, checkpoint=checkpoint, resume=resume)
     arrays.update(pa)
     arrays["Ns"] = np.array(sorted(piles))
     arrays["profile_phis"] = np.asarray(spec["profile_phis"], float)
@@ -332,13 +333,20 @@ def pile_numbers(phis_deg, r: dict, N: int) -> dict:
 
 
 def compare_piles(Ns_spec: dict, *, phi_s_deg=40.0, J=0.5, dt=0.01, seed=0, energy_tol=1e-10,
-                  rho_paper=None, bar=None, say=None) -> tuple[dict, dict]:
+                  rho_paper=None, bar=None, say=None, checkpoint=None,
+                  resume: bool = False) -> tuple[dict, dict]:
     """Both models along the same descending staircase for each N of ``Ns_spec``
     ({N: dict(phis, t_transient, t_average, replicas, batches)}): the full model, Eq. (7) at
     rho = 1 and (if ``rho_paper``) at rho = rho_paper. Returns (arrays, numbers): arrays
     ``N{N}_phis`` and ``N{N}_{full,rho1,rho_paper}_{H_b,H_b_err,v,v_err,Gamma_s,...}``;
     numbers per N and model: ``pile_numbers`` plus wall seconds and the full model's
-    conservation diagnostics (largest drift, budget, smallest event loss, sub-steps)."""
+    conservation diagnostics (largest drift, budget, smallest event loss, sub-steps).
+
+    ``checkpoint``: a folder; each finished staircase (one N, one model) is written there
+    atomically (``granjax.checkpoint``, ``full_compare_N{N}_{model}.npz``, with its settings),
+    and with ``resume`` a staircase whose file exists is loaded instead of run (a file of other
+    settings is refused: ``CheckpointError``, nothing overwritten)."""
+    from . import checkpoint as ck
     from .params import Params, RunSpec
     arrays, nums = {}, {}
     for N, s in Ns_spec.items():
@@ -355,8 +363,24 @@ def compare_piles(Ns_spec: dict, *, phi_s_deg=40.0, J=0.5, dt=0.01, seed=0, ener
                                           energy_tol=energy_tol, protocol="descending"))
         for name, kind, pp in models:
             t0 = time.perf_counter()
-            r = staircase(kind, pp, phis, run, energy_tol=energy_tol, bar=bar, say=say)
-            wall = time.perf_counter() - t0
+            path = None if checkpoint is None else Path(checkpoint) / f"full_compare_N{N}_{name}.npz"
+            settings = dict(N=N, model=kind, rho=float(pp.rho), phi_s_deg=phi_s_deg, J=J,
+                            energy_tol=energy_tol if kind == "full" else None,
+                            phis=phis.tolist(), dt=dt, seed=seed, **{k: s[k] for k in (
+                                "t_transient", "t_average", "replicas", "batches")})
+            if path is not None and resume and path.exists():
+                f = ck.load(path, settings, required=("wall_s",))
+                wall = float(f.pop("wall_s"))
+                r = {k: v for k, v in f.items() if k not in ("settings", "provenance")}
+                if bar is not None:  # the staircase's share of the bar (3 models per N)
+                    bar.update(len(phis) * s["replicas"] * round((s["t_transient"] + s["t_average"]) / dt))
+                if say is not None:
+                    say(f"N = {N} {name}: loaded from {path}")
+            else:
+                r = staircase(kind, pp, phis, run, energy_tol=energy_tol, bar=bar, say=say)
+                wall = time.perf_counter() - t0
+                if path is not None:
+                    ck.save(path, {k: np.asarray(v) for k, v in r.items()}, settings, wall_s=wall)
             for k, v in r.items():
                 arrays[f"N{N}_{name}_{k}"] = np.asarray(v)
             n = pile_numbers(phis, r, N)

@@ -511,7 +511,8 @@ class Reproduction:
         bar = self._bar("full_compare", steps)
         try:
             arrays, table, nums = figure_data(dict(s, dt=self.cfg["dt"]), seed=self.cfg["seed"],
-                                              bar=bar)
+                                              bar=bar, checkpoint=self.out / ".state",
+                                              resume=self.resume)
         finally:
             bar.close()
         return dict(arrays=arrays, table=table, numbers=nums)

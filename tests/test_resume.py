@@ -178,3 +178,27 @@ def test_reproduce_sweep_refuses_a_checkpoint_of_another_sweep(tmp_path):
     with pytest.raises(checkpoint.CheckpointError, match="t_average"):
         rep.stage("profiles")
     assert _digest(ck) == before
+
+
+def test_full_compare_staircases_are_checkpointed_and_resumed(tmp_path, monkeypatch):
+    """The full-model comparison stage of `granjax reproduce`: each finished staircase (one N,
+    one model) is saved; a resumed run loads them (runs nothing) and gives the same arrays."""
+    from granjax import compare_full as C
+
+    piles = {3: dict(phis=[30.0, 18.0], t_transient=2.0, t_average=2.0, replicas=1, batches=2)}
+    kw = dict(dt=0.01, seed=0, energy_tol=1e-10, rho_paper=0.6, checkpoint=tmp_path)
+    a, n = C.compare_piles(piles, **kw)
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == ["full_compare_N3_full.npz", "full_compare_N3_rho1.npz",
+                     "full_compare_N3_rho_paper.npz"]
+    monkeypatch.setattr(C, "staircase", lambda *a_, **k_: pytest.fail("ran a staircase on resume"))
+    b, m = C.compare_piles(piles, **kw, resume=True)
+    assert set(a) == set(b)
+    for k in a:
+        np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=k)
+    assert n["3"]["full"]["phi_d_rest_deg"] == m["3"]["full"]["phi_d_rest_deg"]
+    # another setting: refused, file untouched
+    before = _digest(tmp_path / "full_compare_N3_full.npz")
+    with pytest.raises(checkpoint.CheckpointError, match="t_average"):
+        C.compare_piles({3: dict(piles[3], t_average=4.0)}, **kw, resume=True)
+    assert _digest(tmp_path / "full_compare_N3_full.npz") == before
