@@ -102,10 +102,8 @@ def _choices():
     return get_args(Start), get_args(Method), get_args(Model) + ("full",)
 
 
-def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
-    ref, run = _defaults()
-    starts, methods, models = _choices()
-
+def _add_pile(p: argparse.ArgumentParser, ref: dict, *, with_phi: bool) -> None:
+    """The pile's parameters (simulate, sweep, grad): N, phi (unless a sweep), rho, phi_s, J."""
     g = p.add_argument_group("pile (angles in degrees; defaults: the paper's reference case)")
     g.add_argument("--N", type=int, default=ref["N"], metavar="N",
                    help="number of moving layers, >= 1 (default %(default)s)")
@@ -118,6 +116,13 @@ def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
                    help="static angle in degrees, in (0, 90) (default %(default)s)")
     g.add_argument("--J", type=float, default=ref["J"], metavar="J",
                    help="moment of inertia of a grain, units m d^2, >= 0 (default %(default)s)")
+
+
+def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
+    ref, run = _defaults()
+    starts, methods, models = _choices()
+
+    _add_pile(p, ref, with_phi=with_phi)
 
     g = p.add_argument_group("run (times in (d/g)^1/2)")
     g.add_argument("--dt", type=float, default=run.dt,
@@ -255,17 +260,7 @@ def _add_grad(sub) -> None:
                     "phi_s (granjax.sensitivity; which gradient to trust when: "
                     "docs/sensitivities.md). Derivatives per radian for angles, although the "
                     "angles are given in degrees.")
-    g = pg.add_argument_group("pile (angles in degrees; defaults: the paper's reference case)")
-    g.add_argument("--N", type=int, default=ref["N"], metavar="N",
-                   help="number of moving layers, >= 1 (default %(default)s)")
-    g.add_argument("--phi", type=float, default=ref["phi"], metavar="DEG",
-                   help="incline angle in degrees, in (-90, 90) (default %(default)s)")
-    g.add_argument("--rho", type=float, default=ref["rho"],
-                   help="restitution (quadratic friction) coefficient, >= 0 (default %(default)s)")
-    g.add_argument("--phi-s", dest="phi_s", type=float, default=ref["phi_s"], metavar="DEG",
-                   help="static angle in degrees, in (0, 90) (default %(default)s)")
-    g.add_argument("--J", type=float, default=ref["J"], metavar="J",
-                   help="moment of inertia of a grain, units m d^2, >= 0 (default %(default)s)")
+    _add_pile(pg, ref, with_phi=True)
     g = pg.add_argument_group("run (times in (d/g)^1/2)")
     g.add_argument("--dt", type=float, default=run.dt, help="fixed step (default %(default)s)")
     g.add_argument("--t-transient", dest="t_transient", type=float, default=run.t_transient,
