@@ -230,3 +230,19 @@ def test_cli_grad_of_a_pile_defaults_to_the_ensemble_finite_difference(capsys, m
     d = json.loads(out)
     assert d["method"] == "fd" and d["value"] == 7.5 and d["grad"] == {"phi": 1.0, "rho": 2.0}
     assert d["grad_err"] == {"phi": 0.1, "rho": 0.1} and "rad" in d["units"]["phi"]
+
+
+def test_vmap_over_angles_of_the_exact_one_grain_gradient():
+    """jax.vmap(jax.jacfwd(...)) over phi through the event-located run: each angle's
+    derivative is the closed form's (the design card: gradients vmapped over angles)."""
+    from granjax import exact
+
+    run = _run(100.0)
+    phis = jnp.radians(jnp.array([22.0, 30.0]))
+
+    def v(phi):
+        return G.mean_observable(P1.replace(phi=phi), run, "v_top", method="periodic")
+
+    d = jax.jit(jax.vmap(jax.jacfwd(v)))(phis)
+    ex = jax.vmap(jax.grad(lambda f: exact.one_grain_mean_velocity(f, P1.phi_s, P1.rho, P1.J)))(phis)
+    np.testing.assert_allclose(np.asarray(d), np.asarray(ex), rtol=1e-6)
