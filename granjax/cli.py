@@ -118,13 +118,8 @@ def _add_pile(p: argparse.ArgumentParser, ref: dict, *, with_phi: bool) -> None:
                    help="moment of inertia of a grain, units m d^2, >= 0 (default %(default)s)")
 
 
-def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
-    ref, run = _defaults()
-    starts, methods, models = _choices()
-
-    _add_pile(p, ref, with_phi=with_phi)
-
-    g = p.add_argument_group("run (times in (d/g)^1/2)")
+def _add_times(g, run) -> None:
+    """Step, durations and seed of a run (simulate, sweep, grad)."""
     g.add_argument("--dt", type=float, default=run.dt,
                    help="fixed step, > 0 and below the RK4 stability limit (default %(default)s)")
     g.add_argument("--t-transient", dest="t_transient", type=float, default=run.t_transient,
@@ -134,6 +129,30 @@ def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
     g.add_argument("--seed", type=int, default=run.seed,
                    help="seed of the random start; replica r uses fold_in(seed, r) "
                         "(default %(default)s)")
+
+
+def _add_omega0_and_catch(g, run) -> None:
+    """Initial velocity scale and the stick-slip catch tolerances (simulate, sweep, grad)."""
+    g.add_argument("--omega0", type=float, default=run.omega0,
+                   help="scale of the random initial angular velocities, rad per time unit "
+                        "(default %(default)s)")
+    g.add_argument("--v-catch", dest="v_catch", type=float, default=run.v_catch, metavar="V",
+                   help="a layer reaching its trap with |theta'| <= V comes to rest "
+                        "(default %(default)s)")
+    g.add_argument("--theta-catch", dest="theta_catch", type=float,
+                   default=run.theta_catch, metavar="A",
+                   help="a layer reaching its trap that the force beyond turns back within "
+                        "an excursion <= F rad comes to rest (default %(default)s)")
+
+
+def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
+    ref, run = _defaults()
+    starts, methods, models = _choices()
+
+    _add_pile(p, ref, with_phi=with_phi)
+
+    g = p.add_argument_group("run (times in (d/g)^1/2)")
+    _add_times(g, run)
     g.add_argument("--start", choices=starts, default=run.start,
                    help="initial condition (default %(default)s)")
     g.add_argument("--method", choices=methods, default=run.method,
@@ -147,16 +166,7 @@ def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
     g.add_argument("--batches", type=int, default=run.batches, metavar="B",
                    help="batch means over the averaging window (error bars of one replica) "
                         "(default %(default)s)")
-    g.add_argument("--omega0", type=float, default=run.omega0,
-                   help="scale of the random initial angular velocities, rad per time unit "
-                        "(default %(default)s)")
-    g.add_argument("--v-catch", dest="v_catch", type=float, default=run.v_catch, metavar="V",
-                   help="a layer reaching its trap with |theta'| <= V comes to rest "
-                        "(default %(default)s)")
-    g.add_argument("--theta-catch", dest="theta_catch", type=float,
-                   default=run.theta_catch, metavar="A",
-                   help="a layer reaching its trap that the force beyond turns back within "
-                        "an excursion <= F rad comes to rest (default %(default)s)")
+    _add_omega0_and_catch(g, run)
 
     g.add_argument("--batching", choices=("auto", "vmap", "map"), default=run.batching,
                    help="layout of a batch of runs: lax.map (one after the other), jax.vmap, or "
@@ -262,27 +272,14 @@ def _add_grad(sub) -> None:
                     "angles are given in degrees.")
     _add_pile(pg, ref, with_phi=True)
     g = pg.add_argument_group("run (times in (d/g)^1/2)")
-    g.add_argument("--dt", type=float, default=run.dt, help="fixed step (default %(default)s)")
-    g.add_argument("--t-transient", dest="t_transient", type=float, default=run.t_transient,
-                   metavar="T", help="time discarded before averaging (default %(default)s)")
-    g.add_argument("--t-average", dest="t_average", type=float, default=run.t_average,
-                   metavar="T", help="averaging window (default %(default)s)")
-    g.add_argument("--seed", type=int, default=run.seed,
-                   help="seed of the random start; replica r uses fold_in(seed, r) "
-                        "(default %(default)s)")
+    _add_times(g, run)
     g.add_argument("--replicas", type=int, default=run.replicas, metavar="K",
                    help="independent replicas, >= 1; their spread gives grad_err "
                         "(default %(default)s)")
     g.add_argument("--batches", type=int, default=run.batches, metavar="B",
                    help="batch means of one replica (trajectory method's grad_err) "
                         "(default %(default)s)")
-    g.add_argument("--omega0", type=float, default=run.omega0,
-                   help="scale of the initial angular velocities, rad per time unit "
-                        "(default %(default)s)")
-    g.add_argument("--v-catch", dest="v_catch", type=float, default=run.v_catch, metavar="V",
-                   help="stick-slip catch speed (default %(default)s)")
-    g.add_argument("--theta-catch", dest="theta_catch", type=float, default=run.theta_catch,
-                   metavar="A", help="stick-slip catch excursion, rad (default %(default)s)")
+    _add_omega0_and_catch(g, run)
     g = pg.add_argument_group("gradient")
     g.add_argument("--observable", choices=("H_b", "Q", "v_top", "Gamma_s"), default="H_b",
                    help="flow measure (Eq. (8); v_top = v_N) (default %(default)s)")

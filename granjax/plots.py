@@ -178,6 +178,19 @@ def _ramp_axes(ax, a, key, label, marker):
                 label=f"{label}, {txt}", color="k" if key.endswith("_s") else "tab:blue")
 
 
+def _stage_setting(meta, key):
+    """A setting of the stage a figure came from (``meta["settings"]["stage"][key]``), or None."""
+    return (meta.get("settings") or {}).get("stage", {}).get(key)
+
+
+def _mark_depth_N(ax, meta, *, headroom: float, label: bool) -> None:
+    """A dashed line at H = N (the whole pile) and the y range 0 .. headroom x N."""
+    N = _stage_setting(meta, "N")
+    if N:
+        ax.axhline(N, color="0.6", lw=0.8, ls="--", label=f"N = {N}" if label else None)
+        ax.set_ylim(0, headroom * N)
+
+
 @_drawer("fig5")
 def _fig5(a, meta):
     fig, ax = _new()
@@ -186,7 +199,7 @@ def _fig5(a, meta):
     _ramp_axes(ax, a, "Gamma_b", "Gamma_b", "s")
     ax.plot(a["one_grain_phi_deg"], a["one_grain_v"], "-", color="tab:red", lw=1.2,
             label="one grain on the rough bottom (exact orbit)")
-    rate = (meta.get("settings") or {}).get("stage", {}).get("rate")
+    rate = _stage_setting(meta, "rate")
     ax.set_xlabel("incline angle phi [deg]")
     ax.set_ylabel("velocity gradient Gamma [(g/d)^1/2]")
     ax.set_title(f"ramps at phi' = +-{rate:g} rad per time unit, N = "
@@ -204,10 +217,7 @@ def _fig6(a, meta):
     est = np.asarray(a["trap_estimate_H"], float)
     ax.plot(a["trap_estimate_phi_deg"], np.where(est < 1e3, est, np.nan), "-", color="tab:green",
             lw=1, label="uncoupled trap estimate Gamma_s^2 / [1 - cos(phi_s - phi)]")
-    N = (meta.get("settings") or {}).get("stage", {}).get("N")
-    if N:
-        ax.axhline(N, color="0.6", lw=0.8, ls="--", label=f"N = {N}")
-        ax.set_ylim(0, 1.25 * N)
+    _mark_depth_N(ax, meta, headroom=1.25, label=True)
     ax.set_xlabel("incline angle phi [deg]")
     ax.set_ylabel("flow depth H [d]")
     ax.legend(fontsize=7)
@@ -243,10 +253,7 @@ def _sets_fig(a, meta, labels):
             g = np.linspace(np.min(p[used]) - 1.0, pc - 0.3, 200)  # up to the divergence
             ax.plot(g, divergence_model(g, al, pc), "-", color=c, lw=1,
                     label=f"fit: alpha = {al:.2f} +- {ale:.2f}, phi_c = {pc:.1f} +- {pce:.1f} deg")
-    N = (meta.get("settings") or {}).get("stage", {}).get("N")
-    if N:
-        ax.axhline(N, color="0.6", lw=0.8, ls="--")
-        ax.set_ylim(0, 1.2 * N)
+    _mark_depth_N(ax, meta, headroom=1.2, label=False)
     ax.set_xlabel("incline angle phi [deg]")
     ax.set_ylabel("flow depth H_b [d]")
     ax.legend(fontsize=6)

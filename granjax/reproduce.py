@@ -403,12 +403,13 @@ class Reproduction:
         # Ctrl-C loses at most the angle in progress; --resume reloads the finished angles and
         # the staircase's end states and continues to the numbers of an uninterrupted run.
         ck = self._ckpt(f"sweep_{_stage_name(stage)}_N{N}")
+        first = self._params(N, float(order[0]), **(over or {}))
         settings = dict(stage=_stage_name(stage), N=N, phis=[float(x) for x in order],
                         over=over or {}, protocol=protocol, run=_run_echo(run),
-                        base=_params_echo(self._params(N, float(order[0]), **(over or {}))))
+                        base=_params_echo(first))
         pts, carries = {}, None
         if self.resume and ck.exists():
-            pts, carries = _load_points(ck, settings, self._params(N, float(order[0]), **(over or {})), run)
+            pts, carries = _load_points(ck, settings, first, run)
             bar.update(len(pts) * steps // len(phis))
             if pts:
                 self.log.write(f"  {_stage_name(stage)} N={N}: resumed {len(pts)} of {len(phis)} angles from {ck}\n")
