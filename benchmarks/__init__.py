@@ -1,5 +1,5 @@
 """Benchmarks of granjax (run as ``python -m benchmarks {cost,dtconv,workprec,lyapunov,stress,
-throughput,scaling,compile,all} [--quick]``; summary in ``docs/benchmarks/README.md``).
+throughput,scaling,implicit,compile,all} [--quick]``; summary in ``docs/benchmarks/README.md``).
 
 * ``cost``: wall time per unit simulated time of the accurate ``stickslip`` integrator against
   the ``naive`` diffrax fixed-step RK4 baseline, on the same prepared flowing state.
@@ -12,10 +12,14 @@ throughput,scaling,compile,all} [--quick]``; summary in ``docs/benchmarks/README
 * ``throughput``: per angle-step and layer-step, batch 1-1024, N = 10/50/200, float64/32,
   against a numba loop (``numba_ref``) and scipy ``solve_ivp`` with events.
 * ``scaling``: cost against N (dense K^-1 against the O(N) ``system.chain_solve``), stable dt.
+* ``implicit``: explicit RK4 against the semi-implicit friction scheme ``granjax.imex`` for
+  N = 50-1000: largest stable dt, cost per unit time at the usable dt, error there, cost at
+  equal error (also ``python -m benchmarks.implicit`` with ``--Ns``, ``--replicas``, ``--render``).
 * ``compile``: compile time of each entry point against N and batch; recompilations.
 
 Separate scripts: ``python -m benchmarks.orbit``, ``benchmarks.catch_sensitivity``,
-``benchmarks.grad_memory``, ``benchmarks.sensitivity_chaos``.
+``benchmarks.grad_memory``, ``benchmarks.sensitivity_chaos``, ``benchmarks.nilss``
+(least-squares shadowing of the pile against ensemble finite differences).
 
 Each benchmark writes ``<out>/<name>.md`` (a table for people) and ``<out>/<name>.json``
 (raw numbers), both with the machine, the library versions, the command line and the date.
@@ -26,4 +30,4 @@ float64 is switched on by the entry point (``benchmarks.__main__``) before any a
 """
 
 __all__ = ["cost", "dtconv", "workprec", "lyapunov", "stress", "throughput", "scaling",
-           "compile_time", "numba_ref", "common"]
+           "implicit", "compile_time", "numba_ref", "common"]

@@ -1,4 +1,5 @@
-"""``python -m benchmarks {cost,dtconv,workprec,lyapunov,stress,all} [--quick] [--out docs/benchmarks]``."""
+"""``python -m benchmarks {cost,dtconv,workprec,lyapunov,stress,throughput,scaling,implicit,compile,all}
+[--quick] [--out docs/benchmarks]``."""
 
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ def _floats(s: str) -> list[float]:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__)
     ap.add_argument("which", choices=["cost", "dtconv", "workprec", "lyapunov", "stress",
-                                       "throughput", "scaling", "compile", "all"])
+                                       "throughput", "scaling", "implicit", "compile", "all"])
     ap.add_argument("--quick", action="store_true",
                     help="smoke version (tiny sizes, seconds); writes <name>_quick.md/.json")
     ap.add_argument("--out", default="docs/benchmarks", help="output folder (default docs/benchmarks)")
@@ -73,6 +74,10 @@ def main(argv=None) -> int:
     if a.which in ("scaling", "all"):
         from . import scaling
         scaling.run(a.quick, a.out, dict(reps=a.reps))
+    if a.which in ("implicit", "all"):
+        from . import implicit
+        implicit.run(a.quick, a.out, dict(reps=a.reps),
+                     command=" ".join(["python -m benchmarks", *(argv if argv is not None else sys.argv[1:])]))
     if a.which in ("compile", "all"):
         from . import compile_time
         compile_time.run(a.quick, a.out, {})

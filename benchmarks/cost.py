@@ -23,19 +23,27 @@ Protocol (per angle, one process, compilation excluded):
    other; naive: ``jax.vmap``), and stickslip under ``jax.vmap`` for comparison (there the
    while loop runs until the slowest replica is done and every event branch is evaluated for
    every replica at every sub-step).
+5. The anatomy of one stickslip sub-step without an event (``anatomy``): the same
+   arithmetic in a plain loop, piece by piece (trial RK4 step and end-point evaluation with
+   P; the held layers' forces; the crossing and slip tests), against one naive step, on the
+   first angle's prepared state. No branch depends on the values, so the values do not matter
+   (the loop damps them slightly to keep them bounded).
 """
 
 from __future__ import annotations
 
 import statistics
+import time
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from granjax.params import Params, RunSpec, dt_stability_limit
-from granjax import drivers
+from granjax import drivers, model, naive, stickslip
+from granjax.rk4 import rk4_step
 from granjax.system import make_system
 
 from .common import compile_and_warm, environment, fmt, log, time_compiled, write_outputs
@@ -181,6 +189,8 @@ def measure(phi_deg: float, cfg: dict, batched: bool) -> dict:
                                           else float(np.sum(iters)))
     res["us_per_naive_step"] = 1e6 * nv_s / n_time
     res["sub_step_cost_over_naive_step"] = res["us_per_sub_step"] / res["us_per_naive_step"]
+    if not batched:
+        res["anatomy"] = anatomy(params, st, dt, n_time, reps)
     if batched:
         res["vmap_efficiency_stickslip"] = None  # filled in by run() from the single runs
         res["vmap_efficiency_naive"] = None
@@ -194,6 +204,50 @@ def measure(phi_deg: float, cfg: dict, batched: bool) -> dict:
         f"{res['sub_steps_per_step']:.2f} (times ss {[round(x, 3) for x in t_ss]}, "
         f"nv {[round(x, 4) for x in t_nv]})")
     return res
+
+
+ANATOMY_PARTS = ("trial RK4 step + end evaluation (P W g)", "+ held layers' forces (K theta'')",
+                 "+ crossing and slip tests (quintic, samples)")
+
+
+def anatomy(params: Params, st, dt: float, n: int, reps: int) -> dict:
+    """us per step of the no-event part of a stickslip sub-step, cumulatively by piece
+    (``ANATOMY_PARTS``), and of one naive step, same state and process, alternating."""
+    sys = make_system(params)
+    P = st.P
+    rate = lambda om: model.dissipation_rate(om, sys.rho)
+    f = lambda y: (y[1], stickslip._acc(sys, P, y[0], y[1]), rate(y[1]))
+
+    def loop(level):
+        def body(_, c):
+            th, om, D, acc, react = c
+            th1, om1, D1 = rk4_step(f, (th, om, D), (om, acc, rate(om)), dt)
+            a1 = stickslip._acc(sys, P, th1, om1)
+            r1 = stickslip._reaction(sys, a1, st.held) if level >= 1 else react
+            if level >= 2:
+                cq = stickslip._quintic(th, om, acc, th1, om1, a1, dt)
+                hit, _, _, _ = stickslip._crossing_candidates(cq, sys.phi_s, ~st.held)
+                hit = hit | jnp.any(st.held & ((r1 > sys.upper) | (r1 < sys.lower)
+                                               | (stickslip._violation(sys, react, st.held) > 0)))
+                th1 = th1 + jnp.where(hit, 1e-300, 0.0)  # keep the tests alive
+            return 0.999 * th1, 0.999 * om1, D1, a1, r1
+        c0 = (st.theta, st.omega, st.dissipated, st.acc, st.react)
+        return jax.jit(lambda c: lax.fori_loop(0, n, body, c)), c0
+
+    fns = {i: loop(i) for i in range(len(ANATOMY_PARTS))}
+    nst = eqx.tree_at(lambda s: s.held, st, jnp.zeros_like(st.held))
+    fns["naive"] = (jax.jit(lambda s: naive.advance(sys, s, n, dt)), nst)
+    times = {k: [] for k in fns}
+    for fn, c in fns.values():
+        jax.block_until_ready(fn(c))
+    for _ in range(reps):
+        for k, (fn, c) in fns.items():
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(c))
+            times[k].append(time.perf_counter() - t0)
+    us = {k: 1e6 * min(v) / n for k, v in times.items()}
+    return dict(parts=list(ANATOMY_PARTS), us_per_step=[us[i] for i in range(len(ANATOMY_PARTS))],
+                naive_us_per_step=us["naive"], steps=n, held=int(np.sum(np.asarray(st.held))))
 
 
 def run(quick: bool, out: str, overrides: dict | None = None) -> dict:
@@ -259,6 +313,23 @@ def _markdown(cfg, single, batch, quick, partial=False) -> str:
         L.append(f"| {r['phi']:g} | {r['stickslip']['compile_s']:.2f} | {r['naive']['compile_s']:.2f} | "
                  f"{tr['wall_s']:.2f} | {tr['sub_steps_per_step']:.3f} | {tr['crossings_per_t']:.1f} | "
                  f"{r['naive']['crossings_per_t']:.1f} |")
+    an = [r for r in single if "anatomy" in r]
+    if an:
+        L += ["", "## Anatomy of a sub-step (single runs)", "",
+              "us per step of the no-event part of a stickslip sub-step, the pieces added one after "
+              "the other in a plain loop (`anatomy`: same arithmetic, no while loop, no branch), "
+              "against one naive step on the same state in the same process; then the measured "
+              "average sub-step of the run above (events, the while loop and its branches "
+              "included). In brackets: over the naive step.", "",
+              "| phi (deg) | held layers | " + " | ".join(an[0]["anatomy"]["parts"])
+              + " | average sub-step (run above) | naive step |",
+              "|---|---|" + "---|" * (len(an[0]["anatomy"]["parts"]) + 2)]
+        for r in an:
+            a = r["anatomy"]
+            nv = a["naive_us_per_step"]
+            L.append(f"| {r['phi']:g} | {a['held']} | "
+                     + " | ".join(f"{u:.2f} ({u / nv:.2f})" for u in a["us_per_step"])
+                     + f" | {r['us_per_sub_step']:.2f} ({r['us_per_sub_step'] / nv:.2f}) | {nv:.2f} |")
     if batch:
         B = batch[0]["batch"]
         lay = batch[0].get("layout", {})

@@ -36,7 +36,6 @@ import numpy as np
 
 from granjax import drivers, naive, stickslip
 from granjax.params import Params, RunSpec
-from granjax.rk4 import rk4_step
 from granjax.system import make_system
 
 from .common import block, environment, fmt, log, write_outputs
@@ -53,25 +52,6 @@ def unwrapped(sys, st):
     return st.theta - 2.0 * sys.phi_s * st.k
 
 
-def naive_advance_fwd(sys, st, n_steps: int, dt):
-    """``naive.advance`` (classical RK4 of the same tableau, angles wrapped after each step)
-    written with ``granjax.rk4.rk4_step`` instead of diffrax's step, whose internal loop is a
-    custom-vjp and refuses ``jax.jvp``. Same arithmetic; the benchmark checks that both give
-    the same state."""
-    def f(y):
-        th, om = y
-        return om, sys.Kinv @ (sys.W * sys.force(th, om))
-
-    def body(_, s):
-        th, om, k = s
-        th, om = rk4_step(f, (th, om), f((th, om)), dt)
-        th, k = naive._wrap(th, k, sys.phi_s)
-        return th, om, k
-
-    th, om, k = lax.fori_loop(0, n_steps, body, (st.theta, st.omega, st.k))
-    return eqx.tree_at(lambda x: (x.theta, x.omega, x.k, x.step), st, (th, om, k, st.step + n_steps))
-
-
 def _piece_fn(sys, st, th, om, n_steps, dt, method: str):
     """(s, theta') after ``n_steps`` grid steps of ``dt`` from ``st`` with (theta, theta')
     replaced by (th, om), and the new state: one driver chunk (refresh, then advance)."""
@@ -81,7 +61,7 @@ def _piece_fn(sys, st, th, om, n_steps, dt, method: str):
         s = stickslip.refresh(sys, s)  # acc, react, P from the (perturbed) start
         s = stickslip.advance(sys, s, n_steps, dt, run.v_catch, "lax", theta_catch=run.theta_catch)
     else:
-        s = naive_advance_fwd(sys, s, n_steps, dt)
+        s = naive.advance(sys, s, n_steps, dt)  # unrolled RK4 stages: jvp-able
     return (unwrapped(sys, s), s.omega), s
 
 
@@ -220,13 +200,6 @@ def measure(cfg: dict, method: str = "stickslip", dt: float | None = None, state
     s0 = _to_naive(sts[0]) if method == "naive" else sts[0]
     v0 = jax.random.normal(jax.random.PRNGKey(7), (2, sys.N), s0.theta.dtype)
     chk = tangent_fd_check(sys, s0, jnp.where(s0.held[None], 0.0, v0), n, dt, method)
-    if method == "naive":  # the jvp-able copy is the library's naive method
-        s0 = _to_naive(sts[0])
-        a = jax.jit(lambda x: naive.advance(sys, x, n, dt))(s0)
-        b = jvp_piece(sys, s0, jnp.zeros((2, sys.N), s0.theta.dtype), jnp.asarray(n),
-                      jnp.asarray(dt), "naive")[2]
-        chk["max_diff_vs_naive_advance"] = float(max(np.max(np.abs(np.asarray(unwrapped(sys, a) - unwrapped(sys, b)))),
-                                                     np.max(np.abs(np.asarray(a.omega - b.omega)))))
     return dict(method=method, dt=dt, replicas=reps, lam=float(lams.mean()),
                 lam_err=float(lams.std(ddof=1) / math.sqrt(R)) if R > 1 else float("nan"),
                 lam_min=float(lams.min()), lam_max=float(lams.max()),
@@ -280,10 +253,7 @@ def _markdown(cfg, rows, quick) -> str:
               "discontinuous at the kink (a layer chattering across its trap point takes the force of "
               "one cell or the other depending on which side a step ends), so two trajectories 1e-7 "
               "apart differ by O(dt^2) jumps and their difference is no derivative. Its tangent exponent "
-              "is that of the smooth pieces; the jvp-able copy of the naive step "
-              "(`naive_advance_fwd`) reproduces `naive.advance` to "
-              + ", ".join(f"{r['fd_check'].get('max_diff_vs_naive_advance', float('nan')):.1e}"
-                          for r in rows if r["method"] == "naive") + " over one piece."]
+              "is that of the smooth pieces (the tangent is `jax.jvp` of `naive.advance` itself)."]
     L += ["", "Raw numbers (running estimates per replica): "
           f"`{'lyapunov_quick' if quick else 'lyapunov'}.json`.", ""]
     return "\n".join(L)

@@ -41,7 +41,7 @@ from jax import lax
 from granjax import exact, model, naive, stickslip
 from granjax.params import Params, RunSpec, dt_stability_limit
 from granjax.ramp import with_angle
-from granjax.rk4 import rk4_step
+from granjax.rk4 import GenericRK4, rk4_step
 from granjax.system import PileState, make_system
 
 from . import numba_ref
@@ -101,6 +101,16 @@ advance_naive_batch = jax.jit(jax.vmap(_advance_one, in_axes=(None, 0, 0, None, 
 (angle, state), the system shared (K^-1 once, matrix-matrix products); ``n`` (int32) and ``dt``
 (an array of the state's dtype) are traced, so one compiled program per (system structure,
 B, N, dtype) serves every step count, step and angle."""
+
+
+def _advance_one_generic(sys0, phi, st, n, dt):
+    """``naive.advance`` stepping with ``granjax.rk4.GenericRK4`` (diffrax's generic explicit
+    RK machinery, stages in an inner loop, on the same tableau) instead of the unrolled
+    ``ClassicalRK4``: what the library's naive step cost before it was unrolled."""
+    return naive.advance(with_angle(sys0, phi), st, n, dt, solver=GenericRK4())
+
+
+advance_generic_batch = jax.jit(jax.vmap(_advance_one_generic, in_axes=(None, 0, 0, None, None)))
 
 
 def _advance_one_plain(sys0, phi, st, n, dt):
@@ -201,7 +211,9 @@ def measure_naive(B: int, N: int, dtype_name: str, cfg: dict) -> dict:
 def profile_naive(cfg: dict) -> dict:
     """Where the JAX naive step's time goes (float64): the compiled program's structure
     (while loops, dots, dynamic-update-slices, fusions in the optimised HLO) of
-    ``naive.advance`` (diffrax step) and of the written-out step, and the time per
+    ``naive.advance`` (diffrax solver ``ClassicalRK4``, stages unrolled), of the same with
+    diffrax's generic ERK (``GenericRK4``, stages in a loop) and of the written-out step without
+    a solver class, and the time per
     angle-step of the sines alone (4 N per step) and of the K^-1 products alone (4 per
     step), each in a loop of the same length, against the two full steps."""
     pc = cfg["profile"]
@@ -213,7 +225,8 @@ def profile_naive(cfg: dict) -> dict:
     phis = jnp.asarray(batch_angles(B))
     args = (sys0, phis, st, jnp.int32(n), jnp.float64(cfg["dt"]))
     hlo = {}
-    for name, f in (("diffrax_step", advance_naive_batch), ("plain_step", advance_plain_batch)):
+    for name, f in (("generic_erk", advance_generic_batch), ("diffrax_step", advance_naive_batch),
+                    ("plain_step", advance_plain_batch)):
         txt = f.lower(*args).compile().as_text()
         hlo[name] = {k: txt.count(pat) for k, pat in (("while_loops", " while("), ("dots", " dot("),
                                                        ("dynamic_update_slices", "dynamic-update-slice("),
@@ -222,7 +235,8 @@ def profile_naive(cfg: dict) -> dict:
     x = jnp.asarray(th)
     f_sin = jax.jit(lambda y, m: lax.fori_loop(0, 4 * m, lambda i, z: jnp.sin(z), y))
     f_mm = jax.jit(lambda y, m: lax.fori_loop(0, 4 * m, lambda i, z: z @ Kinv.T, y))
-    fns = dict(diffrax_step=lambda: advance_naive_batch(*args),
+    fns = dict(generic_erk=lambda: advance_generic_batch(*args),
+               diffrax_step=lambda: advance_naive_batch(*args),
                plain_step=lambda: advance_plain_batch(*args),
                sines_only=lambda: f_sin(x, jnp.int32(n)), products_only=lambda: f_mm(x, jnp.int32(n)))
     for f in fns.values():
@@ -321,44 +335,59 @@ def _orbit_setup(phi_deg: float):
     return p, T, v, u0
 
 
-def solve_ivp_orbit(p: Params, omega0: float, t_end: float, method: str, rtol: float):
-    """One grain by hand with ``scipy.integrate.solve_ivp``: integrate the smooth piece,
-    stop at the trap points theta = -+phi_s (terminal events), re-index, restart.
-    Returns (mean downhill velocity over [0, t_end], number of RHS evaluations, events)."""
+def solve_ivp_pile(p: Params, theta0, omega0, k0, t_end: float, method: str, rtol: float):
+    """The pile by hand with ``scipy.integrate.solve_ivp`` (what a user would write): integrate
+    theta'' = K^-1 W g on the smooth piece, stop at the first trap point reached (2 N terminal
+    events: theta_n = -phi_s going down, +phi_s going up), re-index that layer, restart.
+    No held layers (valid while no layer is caught: check it). Returns (theta, omega, k at
+    t_end, number of RHS evaluations, events)."""
     from scipy.integrate import solve_ivp
 
-    phi, phi_s, rho, J = (float(x) for x in (p.phi, p.phi_s, p.rho, p.J))
-    inv = 1.0 / (1.0 + J)
+    N = p.N
+    phi, phi_s, rho = float(p.phi), float(p.phi_s), float(p.rho)
+    A = np.linalg.inv(np.asarray(model.chain_matrix(N, float(p.J)), np.float64)) \
+        * np.arange(N, 0, -1, dtype=np.float64)[None, :]  # K^-1 W
 
     def rhs(t, y):
-        return [y[1], inv * (math.sin(y[0] - phi) - rho * abs(y[1]) * y[1])]
+        th, om = y[:N], y[N:]
+        return np.concatenate([om, A @ (np.sin(th - phi) - rho * np.abs(om) * om)])
 
-    def down(t, y):
-        return y[0] + phi_s
-    down.terminal, down.direction = True, -1.0
+    def event(n, side):
+        def g(t, y):
+            return y[n] - side * phi_s
+        g.terminal, g.direction = True, float(side)
+        return g
+    events = [event(n, side) for n in range(N) for side in (-1, 1)]  # index 2 n + (side > 0)
 
-    def up(t, y):
-        return y[0] - phi_s
-    up.terminal, up.direction = True, 1.0
-
-    t, y, k, nfev, events = 0.0, [phi_s, omega0], 0, 0, 0
-    x0 = -math.sin(phi_s)
+    t, y = 0.0, np.concatenate([np.asarray(theta0, float), np.asarray(omega0, float)])
+    k, nfev, n_ev = np.asarray(k0, float).copy(), 0, 0
     while t < t_end:
         sol = solve_ivp(rhs, (t, t_end), y, method=method, rtol=rtol, atol=rtol * 1e-2,
-                        events=(down, up))
+                        events=events)
         nfev += sol.nfev
-        if sol.status == 1:  # an event: re-index
-            if sol.t_events[0].size:
-                t, y, k = float(sol.t_events[0][0]), [phi_s, float(sol.y_events[0][0][1])], k + 1
-            else:
-                t, y, k = float(sol.t_events[1][0]), [-phi_s, float(sol.y_events[1][0][1])], k - 1
-            events += 1
+        if sol.status == 1:  # the earliest event: re-index that layer
+            hit = [(te[0], i) for i, te in enumerate(sol.t_events) if te.size]
+            t, i = min(hit)
+            y = np.array(sol.y_events[i][0])
+            n, up = divmod(i, 2)
+            y[n] = -phi_s if up else phi_s
+            k[n] += -1.0 if up else 1.0
+            n_ev += 1
         elif sol.status == 0:
-            t, y = t_end, [float(sol.y[0, -1]), float(sol.y[1, -1])]
+            t, y = t_end, sol.y[:, -1]
         else:
             raise RuntimeError(f"solve_ivp failed: {sol.message}")
-    x1 = 2 * math.sin(phi_s) * k - math.sin(y[0])
-    return (x1 - x0) / t_end, nfev, events
+    return y[:N], y[N:], k, nfev, n_ev
+
+
+def solve_ivp_orbit(p: Params, omega0: float, t_end: float, method: str, rtol: float):
+    """One grain by hand with ``solve_ivp`` (``solve_ivp_pile`` at N = 1), started on the
+    trap point +phi_s. Returns (mean downhill velocity over [0, t_end], RHS evaluations,
+    events)."""
+    phi_s = float(p.phi_s)
+    th, _, k, nfev, events = solve_ivp_pile(p, [phi_s], [omega0], [0.0], t_end, method, rtol)
+    x1 = 2 * math.sin(phi_s) * k[0] - math.sin(th[0])
+    return (x1 + math.sin(phi_s)) / t_end, nfev, events
 
 
 def measure_orbit(cfg: dict) -> dict:
@@ -466,10 +495,10 @@ def _markdown(res: dict, quick: bool) -> str:
           "'limit (GEMM)' uses the numpy GEMM rate (the machine's best flop rate), 'limit (loop)' "
           "the in-cache scalar product loop.", "",
           "## Naive RK4: JAX (vmapped) vs numba", "",
-          "'JAX' is `granjax.naive.advance` (diffrax `ClassicalRK4().step`); 'JAX plain' is the "
-          "same vector field, tableau and wrap with the step written out (`granjax.rk4.rk4_step`, "
-          "no diffrax stage loop; `_advance_one_plain`), shown to measure what diffrax's inner "
-          "stage loop costs.", "",
+          "'JAX' is `granjax.naive.advance`: the diffrax solver `granjax.rk4.ClassicalRK4` "
+          "(an `AbstractSolver` whose `step` unrolls the four stages); 'JAX plain' is the same "
+          "vector field, tableau and wrap with `granjax.rk4.rk4_step` called directly, without "
+          "the solver class (`_advance_one_plain`): the two should cost the same.", "",
           "| dtype | N | B | dt | steps | JAX us / angle-step | JAX plain us / angle-step | "
           "numba us / angle-step | numba / JAX | numba / JAX plain | "
           "JAX ns / layer-step | numba ns / layer-step | limit (GEMM) us | limit (loop) us | "
@@ -488,20 +517,22 @@ def _markdown(res: dict, quick: bool) -> str:
     pr = res.get("profile")
     if pr:
         u, h = pr["us_per_angle_step"], pr["hlo"]
+        cols = ("generic_erk", "diffrax_step", "plain_step")
+        row = lambda key: " | ".join(str(h[c][key]) for c in cols)
         L += ["", f"### Where the JAX step's time goes (float64, N = {pr['N']}, B = {pr['B']})", "",
-              "| | diffrax step (`naive.advance`) | written-out step | sines only (4 N per step) | "
-              "K^-1 products only (4 per step) |", "|---|---|---|---|---|",
-              f"| us / angle-step | {u['diffrax_step']:.3g} | {u['plain_step']:.3g} | "
-              f"{u['sines_only']:.3g} | {u['products_only']:.3g} |",
-              f"| while loops in the optimised HLO | {h['diffrax_step']['while_loops']} | "
-              f"{h['plain_step']['while_loops']} | | |",
-              f"| dots | {h['diffrax_step']['dots']} | {h['plain_step']['dots']} | | |",
-              f"| dynamic-update-slices | {h['diffrax_step']['dynamic_update_slices']} | "
-              f"{h['plain_step']['dynamic_update_slices']} | | |",
-              f"| fusions | {h['diffrax_step']['fusions']} | {h['plain_step']['fusions']} | | |", "",
-              "diffrax's explicit RK step runs its stages in an inner `eqxi.while_loop` (stage "
-              "buffers written by dynamic-update-slice), so XLA cannot fuse across stages; the "
-              "written-out step (`granjax.rk4.rk4_step`, the same tableau) has the step loop only."]
+              "| | diffrax generic ERK (`GenericRK4`, stage loop) | `naive.advance` (`ClassicalRK4`, "
+              "unrolled) | `rk4_step` without a solver class | sines only (4 N per step) | "
+              "K^-1 products only (4 per step) |", "|---|---|---|---|---|---|",
+              "| us / angle-step | " + " | ".join(f"{u[c]:.3g}" for c in cols)
+              + f" | {u['sines_only']:.3g} | {u['products_only']:.3g} |",
+              f"| while loops in the optimised HLO | {row('while_loops')} | | |",
+              f"| dots | {row('dots')} | | |",
+              f"| dynamic-update-slices | {row('dynamic_update_slices')} | | |",
+              f"| fusions | {row('fusions')} | | |", "",
+              "diffrax's generic explicit RK step runs its stages in an inner `eqxi.while_loop` "
+              "(stage buffers written by dynamic-update-slice), so XLA cannot fuse across stages. "
+              "That is why `granjax.rk4.ClassicalRK4` is its own `diffrax.AbstractSolver` with the "
+              "stages unrolled (same tableau, same numbers to round-off: `tests/test_rk4.py`)."]
     nf = [r for r in res["naive"] if not r["finite"]]
     L += ["", f"Runs with a non-finite end state: {len(nf)} "
           "(the random start at a coarse step can blow up; timings are kept, noted here)."

@@ -42,6 +42,7 @@ from granjax.params import Params, RunSpec, dt_stability_limit
 from granjax.system import make_system
 
 from . import lyapunov
+from .throughput import _equal_accuracy, solve_ivp_pile
 from .common import block, environment, fmt, log, write_outputs
 
 FULL = dict(
@@ -52,7 +53,8 @@ FULL = dict(
                         reference=[0.00125, 0.000625])),
     traj=dict(N=50, phis=[24.0, 35.0], t_transient=500.0, horizon=2.0, dt_ref=0.01 / 128,
               dts=dict(stickslip=[0.02, 0.01, 0.005, 0.0025, 0.00125, 0.000625],
-                       naive=[0.02, 0.01, 0.005, 0.0025, 0.00125, 0.000625, 0.0003125])),
+                       naive=[0.02, 0.01, 0.005, 0.0025, 0.00125, 0.000625, 0.0003125]),
+              ivp=dict(methods=["RK45", "DOP853"], rtols=[1e-4, 1e-6, 1e-8, 1e-10])),
     stats=dict(N=50, phis=[20.0, 24.0], replicas=8, t_transient=500.0, t_average=500.0,
                batches=10, dts=dict(stickslip=[0.02, 0.01, 0.005], naive=[0.02, 0.01, 0.005])),
 )
@@ -61,7 +63,8 @@ QUICK = dict(  # N = 1 everywhere: one compilation of the driver path serves (a)
     orbit=dict(phi=24.0, periods=2,
                dts=dict(stickslip=[0.04, 0.02], naive=[0.04, 0.02], reference=[0.005])),
     traj=dict(N=1, phis=[24.0], t_transient=1.0, horizon=0.5, dt_ref=0.0025,
-              dts=dict(stickslip=[0.02, 0.01], naive=[0.02, 0.01])),
+              dts=dict(stickslip=[0.02, 0.01], naive=[0.02, 0.01]),
+              ivp=dict(methods=["RK45"], rtols=[1e-6])),
     stats=dict(N=1, phis=[24.0], replicas=1, t_transient=2.0, t_average=4.0, batches=2,
                dts=dict(stickslip=[0.02, 0.01])),
 )
@@ -172,10 +175,50 @@ def traj_part(cfg: dict, reps: int, seed: int, lyap: dict | None) -> dict:
                    catches=ref["catches"], slips=ref["slips"],
                    held_start=int(np.sum(np.asarray(st0.held))), held_end=ref["held_end"],
                    ref2_wall_s=ref2["wall_s"])
+    # the fixed cost of one call (dispatch, checks, batch-of-one wrapping): amortised in a long
+    # run, but a large part of these 2-time-unit walls
+    floor = _timed(fn, (c0, 0, 0.01, "stickslip"), reps)[1]
+    ivp = _ivp_rows(params, st0, ref, rows, o, reps, floor) if o.get("ivp") else None
     lam = lyap.get("lam") if lyap else None
-    return dict(config=o, rows=rows, reference=ref_row, transient_wall_s=tr_wall,
+    return dict(config=o, rows=rows, reference=ref_row, transient_wall_s=tr_wall, solve_ivp=ivp,
+                zero_step_call_s=floor,
                 dt_stability_limit=lim, lyapunov=lam,
                 amplification=math.exp(lam * o["horizon"]) if lam is not None else None)
+
+
+def _ivp_rows(params, st0, ref, rows, o, reps, floor):
+    """The same horizon by scipy ``solve_ivp`` with events (``throughput.solve_ivp_pile``, what
+    a user would write), each tolerance's error against the same reference, and the stickslip
+    wall time at that error (log-log interpolation). Only where no layer is held at the start
+    and none is caught or released in the reference window (solve_ivp has no stick rule);
+    otherwise a reason. ``speedup_net`` compares against the stickslip wall less ``floor`` (one
+    call of zero steps), i.e. the per-time-unit cost of a long run."""
+    if int(np.sum(np.asarray(st0.held))) or ref["catches"] or ref["slips"]:
+        return dict(skipped="layers are held, caught or released in the window: solve_ivp by hand "
+                            "has no stick rule, so the comparison would not be like for like")
+    phi_s = float(params.phi_s)
+    ss = [dict(rel_err=r["err_s"], wall_s=r["wall_s"]) for r in rows
+          if r["method"] == "stickslip" and np.isfinite(r["err_s"])]
+    ss_net = [dict(rel_err=r["rel_err"], wall_s=r["wall_s"] - floor) for r in ss if r["wall_s"] > floor]
+    out = []
+    args = (params, np.asarray(st0.theta), np.asarray(st0.omega), np.asarray(st0.k))
+    solve_ivp_pile(*args, 0.1 * o["horizon"], o["ivp"]["methods"][0], 1e-3)  # warm-up (imports)
+    for method in o["ivp"]["methods"]:
+        for rtol in o["ivp"]["rtols"]:
+            ts = []
+            for _ in range(max(1, min(reps, 3))):
+                t0 = time.perf_counter()
+                th, om, k, nfev, ev = solve_ivp_pile(*args, o["horizon"], method, rtol)
+                ts.append(time.perf_counter() - t0)
+            err = float(np.max(np.abs(th - 2.0 * phi_s * k - ref["s"])))
+            row = dict(method=method, rtol=rtol, err_s=err, err_omega=float(np.max(np.abs(om - ref["omega"]))),
+                       wall_s=min(ts), nfev=nfev, events=ev)
+            row.update(_equal_accuracy(ss, err, min(ts)))
+            row["speedup_net"] = _equal_accuracy(ss_net, err, min(ts))["speedup"]
+            out.append(row)
+            log(f"  traj solve_ivp {method} rtol = {rtol:g}: max|ds| = {err:.2e}, wall {min(ts) * 1e3:.1f} ms, "
+                f"stickslip faster x{fmt(row['speedup'])} at equal error")
+    return out
 
 
 # ------------------------------------------------------------------ (c) N = 50 statistics
@@ -272,6 +315,12 @@ def _plots(out, prefix, res):
                 xs, ys = [x["wall_s"] for x in r], [max(x[q], 1e-17) for x in r]
                 ax.loglog(xs, ys, marker=m, color=c, label=lab)
                 annotate(ax, xs, ys, [x["dt"] for x in r])
+            iv = t.get("solve_ivp")
+            for j, meth in enumerate(("RK45", "DOP853")):
+                r = [x for x in iv if x["method"] == meth] if isinstance(iv, list) else []
+                if r:
+                    ax.loglog([x["wall_s"] for x in r], [max(x[q], 1e-17) for x in r], marker="^",
+                              color=("C2", "C4")[j], label=f"scipy solve_ivp {meth} (rtol 1e-4..1e-10)")
             rr = t["reference"]
             ax.loglog([rr["ref2_wall_s"]], [max(rr["err_vs_2dt_ref"][q], 1e-17)], "*", color="k",
                       ms=10, label=f"stickslip 2 dt_ref vs dt_ref = {rr['dt']:.3g}")
@@ -359,6 +408,25 @@ def _markdown(cfg, res, quick, lyap, partial) -> str:
         L.append(f"| reference | {rr['dt']:.4g} | 0 | 0 | {rr['wall_s'] * 1e3:.1f} | {rr['sub_steps']} | "
                  f"{rr['crossings']} / {rr['catches']} / {rr['slips']} | {rr['held_end']} |")
         L.append("")
+        iv = t.get("solve_ivp")
+        if isinstance(iv, dict):
+            L += [f"scipy `solve_ivp`: not compared here ({iv['skipped']}).", ""]
+        elif iv:
+            L += ["Against scipy `solve_ivp` with 2 N terminal events, re-indexing and restarting at each "
+                  "(`benchmarks/throughput.py: solve_ivp_pile`, atol = rtol / 100), from the same state to the "
+                  "same reference; 'speed-up' = solve_ivp wall / stickslip wall at the same max abs(s - s_ref) "
+                  "(log-log interpolation between the stickslip rows above; 'extrapolated' when outside them). "
+                  f"'net': against the stickslip wall less one call of zero steps ({1e3 * t['zero_step_call_s']:.2f} ms: "
+                  "dispatch, checks, the batch-of-one wrapping), i.e. what a long run costs per time unit.", "",
+                  "| solve_ivp | rtol | max abs(s - s_ref) (rad) | max abs(theta' - theta'_ref) | wall (ms) | "
+                  "RHS evals | events | stickslip wall at that error (ms) | speed-up | speed-up (net) | extrapolated |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+            for r in iv:
+                L.append(f"| {r['method']} | {r['rtol']:g} | {r['err_s']:.2e} | {r['err_omega']:.2e} | "
+                         f"{r['wall_s'] * 1e3:.1f} | {r['nfev']} | {r['events']} | "
+                         f"{fmt(1e3 * r['stickslip_wall_at_err'] if r['stickslip_wall_at_err'] else None)} | "
+                         f"**{fmt(r['speedup'])}** | {fmt(r.get('speedup_net'))} | {r['extrapolated']} |")
+            L.append("")
     if "stats" in res:
         s = res["stats"]
         c = s["config"]

@@ -156,7 +156,9 @@ def _add_common(p: argparse.ArgumentParser, *, with_phi: bool) -> None:
     g.add_argument("--start", choices=starts, default=run.start,
                    help="initial condition (default %(default)s)")
     g.add_argument("--method", choices=methods, default=run.method,
-                   help="integrator: located crossings and held traps, or plain RK4 "
+                   help="integrator: located crossings and held traps, plain RK4, or RK4's "
+                        "re-indexing with the friction linearly implicit (imex: longer steps at "
+                        "large N, looser accuracy, see docs/benchmarks/implicit.md) "
                         "(default %(default)s)")
     g.add_argument("--model", choices=models, default=run.model,
                    help="Eq. (7) with traps, the trap-free averaged model, or the full model of "

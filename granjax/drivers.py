@@ -31,7 +31,7 @@ import jax.numpy as jnp
 from jax import lax
 import numpy as np
 
-from . import checkpoint as _ckpt, model, naive, sharding, stickslip
+from . import checkpoint as _ckpt, imex, model, naive, sharding, stickslip
 from .observables import summarize
 from .params import Params, RunSpec, validate_finite
 from .system import PileState, System, make_system
@@ -73,7 +73,7 @@ def initial_state(sys: System, key, run: RunSpec, loop_kind: str = "lax") -> Pil
         omega = jnp.zeros(N, dtype)
         held = jnp.full(N, sys.trap)
     st = stickslip.init_state(sys, theta, omega, held, loop_kind)
-    if run.method == "naive":
+    if run.method in ("naive", "imex"):
         st = eqx.tree_at(lambda s: (s.held, s.P), st, (jnp.zeros(N, bool), jnp.zeros((N, N), dtype)))
     return st
 
@@ -90,6 +90,8 @@ class _Carry(eqx.Module):
 def _advance_chunk(sys: System, c: _Carry, n, run: RunSpec, loop_kind: str) -> _Carry:
     if run.method == "naive":
         st = naive.advance(sys, c.st, n, run.dt)
+    elif run.method == "imex":
+        st = imex.advance(sys, c.st, n, run.dt)
     else:
         st = stickslip.advance(sys, c.st, n, run.dt, run.v_catch, loop_kind,
                                theta_catch=run.theta_catch)

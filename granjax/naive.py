@@ -1,6 +1,7 @@
 """The design card's baseline: diffrax fixed-step classical RK4, angles wrapped after each step.
 
-Each step is ``ClassicalRK4().step`` on y = (theta, theta', dissipated) with
+Each step is ``ClassicalRK4().step`` (``granjax.rk4``: a diffrax solver with the stages
+unrolled) on y = (theta, theta', dissipated) with
 theta'' = K^-1 W g(theta, theta'); afterwards every theta outside [-phi_s, phi_s] is
 re-indexed (theta -> theta -+ 2 phi_s, k += +-1). It ignores the kink at the trap: a step that
 straddles a crossing integrates the wrong force for part of the step (first-order error), and
@@ -19,7 +20,7 @@ from . import model
 from .rk4 import ClassicalRK4
 from .system import PileState, System
 
-__all__ = ["advance"]
+__all__ = ["advance", "step", "fixed_steps"]
 
 _SOLVER = ClassicalRK4()
 
@@ -39,17 +40,35 @@ def _wrap(theta, k, phi_s):
     return theta + 2 * phi_s * hops, k + hops
 
 
-def advance(sys: System, st: PileState, n_steps: int, dt) -> PileState:
+def step(sys: System, theta, omega, k, dissipated, dt, solver=_SOLVER):
+    """One naive step: ``solver.step`` (default ``ClassicalRK4()``) of length dt on
+    (theta, theta', dissipated), then theta re-indexed into [-phi_s, phi_s) (k += hops).
+    Returns (theta, omega, k, dissipated). Pure jnp (the stages are unrolled), so it runs under
+    ``jax.jvp``, ``jax.grad`` and ``vmap``."""
+    y1, _, _, _, _ = solver.step(_TERM, 0.0, dt, (theta, omega, dissipated), sys, None,
+                                 made_jump=False)
+    theta, omega, D = y1
+    theta, k = _wrap(theta, k, sys.phi_s)
+    return theta, omega, k, D
+
+
+def fixed_steps(st: PileState, n_steps: int, dt, one_step) -> PileState:
+    """The fixed-step loop of the wrapping integrators (``naive``, ``granjax.imex``):
+    ``n_steps`` times (theta, omega, k, dissipated) <- ``one_step`` of them (one step of
+    length dt, re-indexing included), with time, step and hop counters kept."""
     def body(_, s):
         t0 = s.step.astype(s.t.dtype) * dt
-        y0 = (s.theta, s.omega, s.dissipated)
-        y1, _, _, _, _ = _SOLVER.step(_TERM, t0, t0 + dt, y0, sys, None, made_jump=False)
-        theta, omega, D = y1
-        theta, k = _wrap(theta, s.k, sys.phi_s)
+        theta, omega, k, D = one_step(s.theta, s.omega, s.k, s.dissipated)
         n_hops = s.n_hops + jnp.sum(jnp.abs(k - s.k)).astype(jnp.int32)
-        s = eqx.tree_at(lambda x: (x.t, x.step, x.theta, x.omega, x.k, x.dissipated, x.n_hops,
-                                   x.n_iter),
-                        s, (t0 + dt, s.step + 1, theta, omega, k, D, n_hops, s.n_iter + 1))
-        return s
+        return eqx.tree_at(lambda x: (x.t, x.step, x.theta, x.omega, x.k, x.dissipated, x.n_hops,
+                                      x.n_iter),
+                           s, (t0 + dt, s.step + 1, theta, omega, k, D, n_hops, s.n_iter + 1))
 
     return lax.fori_loop(0, n_steps, body, st)
+
+
+def advance(sys: System, st: PileState, n_steps: int, dt, solver=_SOLVER) -> PileState:
+    """``n_steps`` naive steps of ``dt`` with the diffrax solver ``solver`` (default
+    ``ClassicalRK4()``; ``granjax.rk4.GenericRK4()`` gives the same numbers at about twice the
+    cost, for the benchmarks)."""
+    return fixed_steps(st, n_steps, dt, lambda th, om, k, D: step(sys, th, om, k, D, dt, solver))

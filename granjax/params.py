@@ -19,7 +19,8 @@ import equinox as eqx
 import jax
 import numpy as np
 
-__all__ = ["Params", "RunSpec", "REFERENCE", "validate_finite", "dt_stability_limit"]
+__all__ = ["Params", "RunSpec", "REFERENCE", "validate_finite", "dt_stability_limit",
+           "imex_stability_limit"]
 
 
 def _concrete(x) -> bool:
@@ -143,8 +144,18 @@ def dt_stability_limit(params: Params, omega_scale: float = 1.0) -> float:
     return limit
 
 
+def imex_stability_limit(params: Params) -> float:
+    """Estimated largest stable step of ``granjax.imex`` (friction implicit): 1.2 / sqrt(lambda_max)
+    of K^-1 W, below the 1.52-1.72 / sqrt(lambda_max) measured from a flowing start at 24 deg for
+    N = 50-1000 (``python -m benchmarks.implicit``; the driver's |theta'| dt <= phi_s check
+    still applies). Concrete parameters only."""
+    from .model import lambda_max  # local import: model imports params
+
+    return 1.2 / math.sqrt(float(lambda_max(params.N, float(params.J))))
+
+
 Start = Literal["random", "rest"]
-Method = Literal["stickslip", "naive"]
+Method = Literal["stickslip", "naive", "imex"]
 Model = Literal["trap", "averaged"]
 
 
@@ -159,7 +170,10 @@ class RunSpec(eqx.Module):
             ``"rest"`` (every layer in its trap, zero velocity).
         seed: integer seed of the random start (replica r uses ``fold_in(seed, r)``).
         replicas: number of independent replicas (>= 1).
-        method: ``"stickslip"`` (default, accurate: located crossings, held traps) or ``"naive"``
+        method: ``"stickslip"`` (default, accurate: located crossings, held traps), ``"imex"``
+            (``granjax.imex``: the friction linearly implicit, angles wrapped like naive; no
+            friction step limit, second order between crossings, for large N at a looser
+            accuracy: ``docs/benchmarks/implicit.md``) or ``"naive"``
             (diffrax fixed-step RK4, angles wrapped after each step).
         model: ``"trap"`` (Eq. (7)) or ``"averaged"`` (sin(theta - phi) replaced by its mean over
             a cell: no traps; the paper's conclusion).
@@ -204,8 +218,8 @@ class RunSpec(eqx.Module):
         validate_finite("theta_catch", self.theta_catch, 0.0, 1.0)
         if self.start not in ("random", "rest"):
             raise ValueError(f"start = {self.start!r} must be one of 'random', 'rest'")
-        if self.method not in ("stickslip", "naive"):
-            raise ValueError(f"method = {self.method!r} must be one of 'stickslip', 'naive'")
+        if self.method not in ("stickslip", "naive", "imex"):
+            raise ValueError(f"method = {self.method!r} must be one of 'stickslip', 'naive', 'imex'")
         if self.batching not in ("auto", "vmap", "map"):
             raise ValueError(f"batching = {self.batching!r} must be one of 'auto', 'vmap', 'map'")
         if self.model not in ("trap", "averaged"):
@@ -236,8 +250,10 @@ class RunSpec(eqx.Module):
         return int(round(duration / self.dt))
 
     def check_stable(self, params: Params) -> None:
-        """Raise ``ValueError`` when dt exceeds the estimated RK4 stability limit."""
-        lim = dt_stability_limit(params, self.omega0)
+        """Raise ``ValueError`` when dt exceeds the estimated stability limit of the method
+        (RK4's for stickslip and naive, ``imex_stability_limit`` for imex)."""
+        lim = (imex_stability_limit(params) if self.method == "imex"
+               else dt_stability_limit(params, self.omega0))
         if self.dt > lim:
             raise ValueError(
                 f"dt = {self.dt:g} is above the estimated stability limit {lim:.4g} for N = {params.N}, "

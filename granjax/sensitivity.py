@@ -65,7 +65,6 @@ from jax import lax
 from . import exact, naive, stickslip
 from .drivers import SimulationError, _check_inputs, run_pile
 from .params import Params, RunSpec
-from .rk4 import rk4_step
 from .system import make_system
 
 __all__ = ["OBSERVABLES", "PARAMETERS", "METHODS", "UNITS", "flow_measures", "observable_of",
@@ -300,15 +299,11 @@ def _one_grain_replica(params: Params, key, dyn, n_tr, n_end, statics):
 
 
 def naive_step(sys, theta, omega, k, dt):
-    """One step of the naive scheme (``granjax.naive``): classical RK4 (``granjax.rk4``'s
-    tableau) of theta'' = K^-1 W g(theta, theta') with the force of the current cell, then
-    theta wrapped into [-phi_s, phi_s) (k += hops). The same arithmetic as ``naive.advance``
-    without diffrax's step, whose internal loop is reverse-mode only: this one also runs under
-    ``jax.jvp`` / ``jax.jacfwd`` (``tests/test_grad.py`` checks the two agree)."""
-    f = lambda y: (y[1], sys.Kinv @ (sys.W * sys.force(y[0], y[1])))
-    y0 = (theta, omega)
-    th, om = rk4_step(f, y0, f(y0), dt)
-    th, k = naive._wrap(th, k, sys.phi_s)
+    """One step of the naive scheme: ``granjax.naive.step`` (classical RK4 of theta'' =
+    K^-1 W g(theta, theta') with the force of the current cell, then theta wrapped into
+    [-phi_s, phi_s), k += hops), without the dissipated-energy component. Runs under
+    ``jax.jvp`` / ``jax.jacfwd``. Returns (theta, omega, k)."""
+    th, om, k, _ = naive.step(sys, theta, omega, k, jnp.zeros((), theta.dtype), dt)
     return th, om, k
 
 
@@ -337,6 +332,13 @@ def _one_grain_replica_naive(params: Params, key, dyn, n_tr, n_end):
                 v_smooth=jnp.sum(sw_dx) / jnp.where(sw > 0, sw, 1.0), periods=jnp.zeros(()),
                 hops=jnp.sum(k), catches=jnp.zeros((), jnp.int32),
                 stalled=jnp.zeros((), jnp.int32), t_a=nan, t_b=nan)
+
+
+def _check_one_grain_method(run: RunSpec) -> None:
+    """The one-grain loops integrate with stickslip (event-located) or the naive step only."""
+    if run.method not in ("stickslip", "naive"):
+        raise ValueError(f"run.method = {run.method!r}: the one-grain gradients integrate with "
+                         "'stickslip' or 'naive'")
 
 
 def _one_grain_dyn(run: RunSpec):
@@ -381,6 +383,7 @@ def one_grain_observables(params: Params, run: RunSpec, key=None, *, loop_kind: 
         raise ValueError(f"N = {params.N} : the periodic orbit (whole-period averages) is for "
                          "N = 1; use method 'trajectory' or 'windowed' for a pile")
     dyn, n_tr, n_end = _one_grain_dyn(run)
+    _check_one_grain_method(run)
     statics = ("naive",) if run.method == "naive" else (loop_kind, checkpoints)
     return _one_grain_jit(params, _keys(run, key), dyn, *_lengths(run, n_tr, n_end), statics)
 
@@ -568,6 +571,7 @@ def one_grain_jacobian(params: Params, run: RunSpec, key=None, *, mode: str = "f
     if run.method == "naive" and mode == "reverse":
         raise ValueError("mode = 'reverse' is not available for the naive one-grain loop (its "
                          "length is traced); use mode 'forward'")
+    _check_one_grain_method(run)
     dyn, n_tr, n_end = _one_grain_dyn(run)
     statics = (("naive",) if run.method == "naive" else
                ("lax" if mode == "forward" else "checkpointed", checkpoints))
