@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .common import environment, fmt, log, write_outputs
-from .sensitivity_chaos import _growth  # the plain trajectory gradient against T
+from .sensitivity_chaos import _growth, draw_growth  # the plain trajectory gradient against T
 
 FULL = dict(N=50, phis=[20.0, 18.0, 22.0], dt=0.01, mothers=8, per_mother=8, spacing=25.0,
             t_transient=1000.0, flowing=12, m=6, dT=1.0, n_samples=5, skip=5, K=500,
@@ -156,16 +156,7 @@ def _plot(path, growth, a, cfg):
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7.2, 4.8))
-    t = np.asarray(growth["times"])
-    G = np.asarray(growth["abs_grad"])
-    for g in G:
-        ax.semilogy(t, g, color="0.8", lw=0.8)
-    ax.semilogy(t, np.median(G, 0), "k-", lw=2,
-                label="plain gradient through the run (median; grey: single runs)")
-    lam = a["spectrum"]["mean"][0] if a.get("spectrum") else 0.7
-    j = len(t) // 3
-    ax.semilogy(t, np.median(G, 0)[j] * np.exp(lam * (t - t[j])), "k:", lw=1,
-                label=f"exp(lambda_1 T), lambda_1 = {lam:.2f}")
+    draw_growth(ax, growth, a["spectrum"]["mean"][0] if a.get("spectrum") else None, "lambda_1")
     by = a["nilss"]["by_horizon"]
     T = np.array([r["T"] for r in by])
     g = np.array([r["grad"]["phi"] for r in by])

@@ -147,21 +147,29 @@ def _growth(cfg, states, p, run, sh):
     return dict(times=tg["times"].tolist(), abs_grad=curves, value=vals, wall_s=time.perf_counter() - t0)
 
 
+def draw_growth(ax, growth, lam, lam_name="lambda"):
+    """The plain trajectory gradient against T on ``ax``: single runs (grey), their median and
+    (unless ``lam`` is None) exp(lam T) through the median at a third of the range. Shared by
+    the NILSS benchmark."""
+    t = np.asarray(growth["times"])
+    G = np.asarray(growth["abs_grad"])
+    for g in G:
+        ax.semilogy(t, g, color="0.75", lw=0.8)
+    ax.semilogy(t, np.median(G, 0), "k-", lw=2,
+                label="plain gradient through the run, |dH_b/dphi| (median; grey: single runs)")
+    if lam is not None:
+        j = len(t) // 3
+        ax.semilogy(t, np.median(G, 0)[j] * np.exp(lam * (t - t[j])), "k:", lw=1,
+                    label=f"exp({lam_name} T), {lam_name} = {lam:.2f}")
+
+
 def _plot(path, growth, angle_out, cfg):
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.8))
-    t = np.asarray(growth["times"])
-    G = np.asarray(growth["abs_grad"])
-    for g in G:
-        ax.semilogy(t, g, color="0.75", lw=0.8)
-    ax.semilogy(t, np.median(G, 0), "k-", lw=2, label="plain gradient through the run, |dH_b/dphi| (median; grey: single runs)")
-    lam = angle_out["lyapunov"]["mean"]
-    ref = np.median(G, 0)[len(t) // 3]
-    ax.semilogy(t, ref * np.exp(lam * (t - t[len(t) // 3])), "k:", lw=1,
-                label=f"exp(lambda T), lambda = {lam:.2f} (tangent growth)")
+    draw_growth(ax, growth, angle_out["lyapunov"]["mean"])
     by = angle_out["windowed"]["by_tau"]
     lag = np.array([r["lag"] for r in by])
     g = np.abs([r["grad"]["phi"] for r in by])
