@@ -49,9 +49,10 @@ class System(eqx.Module):
 STRUCTURED_MIN_N = 500
 """From this N on, ``make_system`` represents K^-1 by ``ChainInverse`` (O(N) per product)
 instead of the dense matrix (O(N^2)): measured by ``python -m benchmarks scaling`` (naive RK4
-step, 2-core CPU: the structured solve is 3.3x faster for one pile at N = 500 and 8.8x at
-N = 1000, 1.2x for a vmapped batch of 16 at N = 1000; the dense product is faster below,
-e.g. 2.6x at N = 200 for one pile). Only ``Kinv @ v`` products use it (``granjax.naive``);
+step, 2-core CPU, load ~2: the structured solve is 1.8x faster for one pile at N = 500 and 5.2x
+at N = 1000; for a vmapped batch of 16 the dense matrix-matrix product is as fast at N = 1000
+(0.9x) and faster below; for one pile the dense product is faster below N = 500, e.g. 2.3x at
+N = 200). Only ``Kinv @ v`` products use it (``granjax.naive``);
 the stick-slip method uses the constrained inverse P."""
 
 
