@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import datetime as _dt
 import hashlib
 import json
@@ -157,6 +158,17 @@ def compile_and_warm(jitted, args):
     out = block(compiled(*args))
     t_warm = time.perf_counter() - t0
     return compiled, out, t_compile, t_warm
+
+
+def study_parser(prog: str, doc: str, quick_help: str) -> argparse.ArgumentParser:
+    """The options every study shares: --quick (smoke version), --out, --render JSON."""
+    ap = argparse.ArgumentParser(prog=prog, description=doc,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help=f"smoke version ({quick_help})")
+    ap.add_argument("--out", default="docs/benchmarks", help="output folder (default: docs/benchmarks)")
+    ap.add_argument("--render", default=None, metavar="JSON",
+                    help="re-write the markdown and plot of a finished run from its JSON (no simulation)")
+    return ap
 
 
 def log(msg: str) -> None:

@@ -30,7 +30,6 @@ below N = 500, ``ChainInverse`` from 500):
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -43,7 +42,7 @@ from granjax import imex, model, naive
 from granjax.params import Params, dt_stability_limit
 from granjax.system import make_system
 
-from .common import block, environment, fmt, log, time_compiled, write_outputs
+from .common import block, environment, fmt, log, study_parser, time_compiled, write_outputs
 from .throughput import naive_state, random_start
 
 FULL = dict(Ns=[50, 200, 500, 1000], phi=24.0, seed=0, replicas=3, t_prep=1.0, t_probe=5.0,
@@ -443,15 +442,10 @@ def _plot(res, path) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.implicit", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="smoke version (N = 20, seconds)")
-    ap.add_argument("--out", default="docs/benchmarks")
+    ap = study_parser("python -m benchmarks.implicit", __doc__, "N = 20, seconds")
     ap.add_argument("--Ns", type=lambda s: [int(x) for x in s.split(",")], default=None)
     ap.add_argument("--replicas", type=int, default=None)
     ap.add_argument("--reps", type=int, default=None)
-    ap.add_argument("--render", default=None, metavar="JSON",
-                    help="re-write the markdown and plot of a finished run from its JSON (no simulation)")
     a = ap.parse_args(argv)
     if a.render:
         render(a.render)

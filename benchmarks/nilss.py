@@ -23,7 +23,6 @@ Writes ``nilss{,_quick}.md/.json`` and ``nilss_growth{,_quick}.png``.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -31,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import environment, fmt, log, write_outputs
-from .sensitivity_chaos import _growth, draw_growth  # the plain trajectory gradient against T
+from .common import environment, fmt, log, study_parser, write_outputs
+from .sensitivity_chaos import _growth, draw_growth, prepared_ensemble  # shared with that study
 
 FULL = dict(N=50, phis=[20.0, 18.0, 22.0], dt=0.01, mothers=8, per_mother=8, spacing=25.0,
             t_transient=1000.0, flowing=12, m=6, dT=1.0, n_samples=5, skip=5, K=500,
@@ -89,16 +88,7 @@ def _spectrum(cfg, p, run, states, nilss, sh):
 
 
 def _angle(cfg, phi, nilss, sh, Params, RunSpec):
-    p = Params.from_degrees(N=cfg["N"], phi=phi)
-    R = cfg["mothers"] * cfg["per_mother"]
-    run = RunSpec(dt=cfg["dt"], t_transient=cfg["t_transient"], t_average=cfg["T_fd"],
-                  replicas=R, seed=cfg["seed"])
-    out = dict(phi=phi, replicas=R)
-    t0 = time.perf_counter()
-    states = sh.prepare_states(p, run, mothers=cfg["mothers"], per_mother=cfg["per_mother"],
-                               spacing=cfg["spacing"], flowing=cfg["flowing"])
-    out["prepare_s"] = time.perf_counter() - t0
-    log(f"phi = {phi:g} deg: {R} states ({out['prepare_s']:.1f} s)")
+    p, run, states, out = prepared_ensemble(cfg, phi, cfg["T_fd"], sh, Params, RunSpec)
     out["spectrum"] = _spectrum(cfg, p, run, states, nilss, sh)
 
     m = cfg["m"]
@@ -329,10 +319,7 @@ def render(json_path: str) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.nilss", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="smoke version (N = 8, under a minute)")
-    ap.add_argument("--out", default="docs/benchmarks")
+    ap = study_parser("python -m benchmarks.nilss", __doc__, "N = 8, under a minute")
     ap.add_argument("--phis", type=lambda s: [float(x) for x in s.split(",")], default=None)
     ap.add_argument("--m", type=int, default=None, help="homogeneous tangents (0: from the spectrum)")
     ap.add_argument("--K", type=int, default=None, help="segments per NILSS trajectory")
@@ -346,8 +333,6 @@ def main(argv=None) -> int:
     ap.add_argument("--m-scan", type=lambda s: [int(x) for x in s.split(",") if x], default=None,
                     help="more values of m to run on the same trajectories, e.g. 4,8")
     ap.add_argument("--tag", default="", help="suffix of the output files (nilss_TAG.md/.json)")
-    ap.add_argument("--render", default=None, metavar="JSON",
-                    help="re-write the markdown and plot of a finished run from its JSON")
     a = ap.parse_args(argv)
     if a.render:
         render(a.render)

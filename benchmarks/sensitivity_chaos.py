@@ -27,14 +27,13 @@ Writes ``sensitivity_chaos{,_quick}.md/.json`` and ``sensitivity_growth{,_quick}
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
 
 import numpy as np
 
-from .common import environment, fmt, log, loadavg, write_outputs
+from .common import environment, fmt, log, loadavg, study_parser, write_outputs
 
 FULL = dict(N=50, phis=[18.0, 20.0, 22.0], dt=0.01, mothers=8, per_mother=8, spacing=25.0,
             t_transient=1000.0, flowing=12, tau=10.0, n_sub=10, windows=4,
@@ -50,17 +49,29 @@ LONG = dict(FULL, phis=[20.0], per_mother=4, T_fd=600.0, fd_sub=120, h_rho=None,
 the slow part of the response reaches."""
 
 
-def _angle(cfg, phi_deg, sh, Params, RunSpec):
+def prepared_ensemble(cfg, phi_deg, t_average, sh, Params, RunSpec):
+    """The ensemble of one angle: mothers x per_mother states near the stationary flow.
+
+    Returns (params, run, states, out) with out = {phi, replicas, prepare_s}; shared by this
+    study and `benchmarks.nilss`, so both validate against the same kind of ensemble.
+    """
     p = Params.from_degrees(N=cfg["N"], phi=phi_deg)
     R = cfg["mothers"] * cfg["per_mother"]
-    run = RunSpec(dt=cfg["dt"], t_transient=cfg["t_transient"],
-                  t_average=cfg["windows"] * cfg["tau"], replicas=R, seed=cfg["seed"])
+    run = RunSpec(dt=cfg["dt"], t_transient=cfg["t_transient"], t_average=t_average,
+                  replicas=R, seed=cfg["seed"])
     out = dict(phi=phi_deg, replicas=R)
     t0 = time.perf_counter()
     states = sh.prepare_states(p, run, mothers=cfg["mothers"], per_mother=cfg["per_mother"],
                                spacing=cfg["spacing"], flowing=cfg["flowing"])
     out["prepare_s"] = time.perf_counter() - t0
-    log(f"phi = {phi_deg:g}: {R} states in {out['prepare_s']:.1f} s (load {loadavg()})")
+    log(f"phi = {phi_deg:g} deg: {R} states in {out['prepare_s']:.1f} s (load {loadavg()})")
+    return p, run, states, out
+
+
+def _angle(cfg, phi_deg, sh, Params, RunSpec):
+    p, run, states, out = prepared_ensemble(cfg, phi_deg, cfg["windows"] * cfg["tau"],
+                                            sh, Params, RunSpec)
+    R = out["replicas"]
 
     t0 = time.perf_counter()
     ly = [sh.lyapunov(p, states[i * (R // cfg['lyap_states'])], run, T=cfg["lyap_T"], renorm=1.0)
@@ -405,16 +416,12 @@ def render(json_path: str, command: str | None = None) -> None:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.sensitivity_chaos", description=__doc__,
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="smoke version (N = 8, seconds of simulation)")
-    ap.add_argument("--render", default=None, metavar="JSON",
-                    help="re-write the markdown (and plot) of a finished run from its JSON")
+    ap = study_parser("python -m benchmarks.sensitivity_chaos", __doc__,
+                      "N = 8, seconds of simulation")
     ap.add_argument("--command", default=None, help="with --render: the command that made the JSON")
     ap.add_argument("--observables", action="store_true",
                     help="only: every flow measure at 20 deg (32 states), mother-level error bars")
     ap.add_argument("--long", action="store_true", help="only the long-horizon FD at 20 deg (T = 600)")
-    ap.add_argument("--out", default="docs/benchmarks")
     ap.add_argument("--phis", type=lambda s: [float(x) for x in s.split(",")], default=None,
                     help="angles in degrees, e.g. 18,20,22")
     ap.add_argument("--mothers", type=int, default=None)
