@@ -61,25 +61,20 @@ from pathlib import Path
 
 import numpy as np
 
+from .common import environment, log
+
 FD_REF = {  # docs/sensitivity_chaotic.md, 64 replicas, read over [300, 600]
     18.0: dict(phi=(37.9, 4.2), rho=(-0.56, 0.66)),
     20.0: dict(phi=(75.6, 3.9), rho=(-8.59, 1.3)),
     22.0: dict(phi=(107.0, 6.8), rho=(-14.7, 2.3)),
 }
 TCS = [0.5, 1, 2, 4, 10, 20, 50, 100, 200, 300, 400, 500, 600]
-EPSS = [0.3, 1e-1, 3e-2, 1e-2, 1e-3, 1e-4, 1e-6, 0.0]
-
-
-def log(msg):
-    sys.stderr.write(f"[{time.strftime('%H:%M:%S')}] {msg}\n")
-    sys.stderr.flush()
 
 
 # ----------------------------------------------------------------------------- sampling
 
 def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
     import jax
-    jax.config.update("jax_enable_x64", True)
     import equinox as eqx
     import jax.numpy as jnp
     from jax import lax
@@ -92,7 +87,9 @@ def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
     run = RunSpec(dt=0.01, t_transient=transient, t_average=0.0, replicas=traj, seed=seed)
     dyn = sh._dynamics(run)
     sub = int(round(dt_sample / run.dt))
-    assert sub <= dyn.chunk
+    if not 1 <= sub <= dyn.chunk:
+        raise ValueError(f"--sample {dt_sample:g} must lie between dt = {run.dt:g} and "
+                         f"{dyn.chunk * run.dt:g} time units (one chunk of the integrator)")
     blk_t = 500.0
     n_blk = int(round(length / blk_t))
     n_per = int(round(blk_t / dt_sample))
@@ -160,9 +157,12 @@ def windowed(finals, p, run, wrt, tau=4.0, n_sub=8, windows=8):
 # ----------------------------------------------------------------------------- analysis
 
 def _hb_weights(v):
-    Q, E = v.sum(), (v ** 2).sum()
-    g = 8 * Q / (3 * E) - 8 * Q ** 2 * v / (3 * E ** 2)  # dH_b/dv_m
-    return np.flip(np.cumsum(np.flip(g))), 4 * Q ** 2 / (3 * E)  # w_n = sum_{m>=n} g_m
+    """(w, H_b) of a mean profile v: H_b by the project's one definition
+    (``granjax.shadowing.flow_observable``) and w_n = sum_{m>=n} dH_b/dv_m by autodiff."""
+    import jax
+    from granjax.shadowing import flow_observable
+    Hb, g = jax.value_and_grad(lambda u: flow_observable("H_b", u))(np.asarray(v, float))
+    return np.flip(np.cumsum(np.flip(np.asarray(g)))), float(Hb)
 
 
 def _xcorr_int(X, Bc, L):
@@ -188,7 +188,7 @@ def analyse(path, tmax=600.0, windowed_res=None, t_b=(2.0, 4.0)):
     # mean profile and H_b weights (from the displacement increments: exact)
     v_r = np.cumsum((x[:, -1] - x[:, 0]) / T_traj, axis=-1)
     w, Hb = _hb_weights(v_r.mean(0))
-    Hb_r = [ _hb_weights(v)[1] for v in v_r]
+    Hb_r = [_hb_weights(v)[1] for v in v_r]
     half = S // 2
     Hb_h = [_hb_weights(np.cumsum((x[:, e] - x[:, s]).mean(0) / ((e - s) * ds)))[1]
             for s, e in ((0, half), (half, S - 1))]
@@ -364,6 +364,8 @@ def main(argv=None):
     ap.add_argument("--analyse-only", action="store_true")
     ap.add_argument("--out", default="runs/fdt", help="samples, JSON and text report (default runs/fdt)")
     a = ap.parse_args(argv)
+    import jax
+    jax.config.update("jax_enable_x64", True)  # float64, the reference precision (sampling and H_b)
     wrt = [w for w in a.wrt.split(",") if w]
     os.makedirs(a.out, exist_ok=True)
     path = Path(a.out) / f"fdt_{a.phi:g}.npz"
@@ -379,6 +381,7 @@ def main(argv=None):
         wres = json.loads(wpath.read_text())
     out = analyse(path, a.tmax, wres)
     out["wall_s"] = time.perf_counter() - t0
+    out["environment"] = environment()
     out["command"] = "python -m benchmarks.fdt_response " + " ".join(argv if argv is not None else sys.argv[1:])
     (Path(a.out) / f"fdt_{a.phi:g}.json").write_text(json.dumps(out, indent=1))
     txt = report(out, FD_REF.get(a.phi, {}))
