@@ -42,8 +42,9 @@ import numpy as np
 from jax import lax
 
 from granjax.params import Params, RunSpec, dt_stability_limit
-from granjax import drivers, model, naive, stickslip
-from granjax.rk4 import rk4_step
+from granjax import drivers, model
+from granjax.integrators import naive, stickslip
+from granjax.integrators.rk4 import rk4_step
 from granjax.system import make_system
 
 from .common import compile_and_warm, environment, fmt, log, time_compiled, write_outputs

@@ -78,7 +78,8 @@ def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
     import equinox as eqx
     import jax.numpy as jnp
     from jax import lax
-    from granjax import shadowing as sh, stickslip
+    from granjax.sensitivity import shadowing as sh
+    from granjax.integrators import stickslip
     from granjax.drivers import _advance_chunk
     from granjax.params import Params, RunSpec
     from granjax.system import make_system
@@ -144,7 +145,7 @@ def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
 
 def windowed(finals, p, run, wrt, tau=4.0, n_sub=8, windows=8):
     """Exact short-time response (tangent, saltation included) from the final states."""
-    from granjax import shadowing as sh
+    from granjax.sensitivity import shadowing as sh
     from granjax.params import RunSpec
     r2 = RunSpec(dt=run.dt, t_transient=0.0, t_average=tau * windows, replicas=len(finals), seed=0)
     t0 = time.perf_counter()
@@ -158,9 +159,9 @@ def windowed(finals, p, run, wrt, tau=4.0, n_sub=8, windows=8):
 
 def _hb_weights(v):
     """(w, H_b) of a mean profile v: H_b by the project's one definition
-    (``granjax.shadowing.flow_observable``) and w_n = sum_{m>=n} dH_b/dv_m by autodiff."""
+    (``granjax.sensitivity.shadowing.flow_observable``) and w_n = sum_{m>=n} dH_b/dv_m by autodiff."""
     import jax
-    from granjax.shadowing import flow_observable
+    from granjax.sensitivity.shadowing import flow_observable
     Hb, g = jax.value_and_grad(lambda u: flow_observable("H_b", u))(np.asarray(v, float))
     return np.flip(np.cumsum(np.flip(np.asarray(g)))), float(Hb)
 

@@ -38,7 +38,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from granjax import imex, model, naive
+from granjax.integrators import imex, naive
+from granjax import model
 from granjax.params import Params, dt_stability_limit
 from granjax.system import make_system
 

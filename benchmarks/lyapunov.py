@@ -34,7 +34,8 @@ import jax.numpy as jnp
 from jax import lax
 import numpy as np
 
-from granjax import drivers, naive, stickslip
+from granjax import drivers
+from granjax.integrators import naive, stickslip
 from granjax.params import Params, RunSpec
 from granjax.system import make_system
 

@@ -5,7 +5,7 @@ d<H_b>/drho of the chaotic pile, against central FD of the ensemble mean.
 
 1. Validation on Lorenz-63 (d<z>/drho ~ 1.01) with the same code, several seeds.
 2. Per angle (N = 50, reference case otherwise): an ensemble of states
-   (``granjax.shadowing.prepare_states``: M mothers from a shallow start, ``t_transient``, then
+   (``granjax.sensitivity.shadowing.prepare_states``: M mothers from a shallow start, ``t_transient``, then
    ``per_mother`` states ``spacing`` apart; the ensemble of ``docs/sensitivity_chaotic.md``).
 3. The Lyapunov spectrum (``nilss.pile_spectrum``: QR iteration of ``spec_m`` tangents, the flow
    direction projected out) on a few states: how many exponents are positive, which fixes m.
@@ -269,8 +269,8 @@ def _markdown(cfg, lor, angles, png, quick, total) -> str:
 def run(quick: bool, out_dir: str, overrides: dict | None = None, tag: str = "") -> dict:
     import jax
     jax.config.update("jax_enable_x64", True)
-    from granjax import nilss
-    from granjax import shadowing as sh
+    from granjax.sensitivity import nilss
+    from granjax.sensitivity import shadowing as sh
     from granjax.params import Params, RunSpec
 
     cfg = dict(QUICK if quick else FULL)

@@ -4,7 +4,7 @@
 
 For each N (reference case, phi = 24 deg):
 
-1. **Cost of one naive RK4 step** (``granjax.naive.advance``, the library's code unchanged)
+1. **Cost of one naive RK4 step** (``granjax.integrators.naive.advance``, the library's code unchanged)
    with ``System.Kinv`` the dense inverse (one N x N product per right-hand side, O(N^2)) or
    the operator ``granjax.system.ChainInverse`` (``chain_solve``: one tridiagonal solve and
    three band products, O(N)), for one pile and for a vmapped batch of angles; the same
@@ -28,7 +28,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from granjax import model, naive
+from granjax import model
+from granjax.integrators import naive
 from granjax.params import Params, dt_stability_limit
 from granjax.ramp import with_angle
 from granjax.system import ChainInverse, make_system
@@ -189,7 +190,7 @@ def _markdown(res: dict, quick: bool) -> str:
     cfg = res["config"]
     L = [f"# Cost as N grows: dense K^-1 vs structured O(N) solve; stable dt"
          f"{' (quick smoke run: not a measurement)' if quick else ''}", "", "@@ENV@@", "",
-         f"Naive RK4 (`granjax.naive.advance`, unchanged) with `System.Kinv` dense or "
+         f"Naive RK4 (`granjax.integrators.naive.advance`, unchanged) with `System.Kinv` dense or "
          f"`ChainInverse` (`granjax.system.chain_solve`), reference case, phi = {cfg['phi']:g} deg "
          "(batch: angles over 20-30 deg), random start, dt = half the estimated limit for the "
          "timing; compile excluded, the two alternating, minimum of "

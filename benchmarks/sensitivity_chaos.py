@@ -1,12 +1,12 @@
 """Gradients of <H_b> for the chaotic pile: the plain trajectory gradient, the windowed-tangent
-estimator (``granjax.shadowing.windowed_gradient``) and central finite differences of the
+estimator (``granjax.sensitivity.shadowing.windowed_gradient``) and central finite differences of the
 ensemble mean with common random numbers.
 
 ``python -m benchmarks.sensitivity_chaos [--quick] [--out docs/benchmarks] [--replicas R] ...``
 
 For each angle (N = 50, phi in {18, 20, 22} deg, reference case otherwise):
 
-1. An ensemble of R replica states (``granjax.shadowing.prepare_states``): M mothers start
+1. An ensemble of R replica states (``granjax.sensitivity.shadowing.prepare_states``): M mothers start
    shallow (top 12 layers random, the rest held in their traps: the stationary flow at these
    angles is 5 to 15 layers deep, and a random start over the whole depth takes ~4000 time
    units to drain), run ``t_transient``, then give one state every ``spacing`` time units.
@@ -258,7 +258,7 @@ def _markdown(cfg, angles, growth, png, quick) -> str:
 def run(quick: bool, out_dir: str, overrides: dict | None = None, long: bool = False) -> dict:
     import jax
     jax.config.update("jax_enable_x64", True)
-    from granjax import shadowing as sh
+    from granjax.sensitivity import shadowing as sh
     from granjax.params import Params, RunSpec
 
     cfg = dict(QUICK if quick else (LONG if long else FULL))
@@ -306,7 +306,7 @@ def _group_sem(x, size):
 def run_observables(out_dir: str, overrides: dict | None = None) -> dict:
     import jax
     jax.config.update("jax_enable_x64", True)
-    from granjax import shadowing as sh
+    from granjax.sensitivity import shadowing as sh
     from granjax.params import Params, RunSpec
 
     cfg = dict(OBS)

@@ -4,7 +4,7 @@
 
 Four parts, each in one process (ratios are measured side by side, compile excluded):
 
-1. **Naive RK4, JAX vs numba.** ``granjax.naive.advance`` under ``jax.vmap`` over a batch of
+1. **Naive RK4, JAX vs numba.** ``granjax.integrators.naive.advance`` under ``jax.vmap`` over a batch of
    B angles (one compiled program; K^-1 shared, so the products are matrix-matrix) against
    ``benchmarks.numba_ref.naive_rk4_batch`` (the same algorithm, a hand-written loop, one
    pile after the other, single-threaded), for B x N x {float64, float32}. The same random
@@ -38,10 +38,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from granjax import exact, model, naive, stickslip
+from granjax import exact, model
+from granjax.integrators import naive, stickslip
 from granjax.params import Params, RunSpec, dt_stability_limit
 from granjax.ramp import with_angle
-from granjax.rk4 import GenericRK4, rk4_step
+from granjax.integrators.rk4 import GenericRK4, rk4_step
 from granjax.system import PileState, make_system
 
 from . import numba_ref
@@ -104,7 +105,7 @@ B, N, dtype) serves every step count, step and angle."""
 
 
 def _advance_one_generic(sys0, phi, st, n, dt):
-    """``naive.advance`` stepping with ``granjax.rk4.GenericRK4`` (diffrax's generic explicit
+    """``naive.advance`` stepping with ``granjax.integrators.rk4.GenericRK4`` (diffrax's generic explicit
     RK machinery, stages in an inner loop, on the same tableau) instead of the unrolled
     ``ClassicalRK4``: what the library's naive step cost before it was unrolled."""
     return naive.advance(with_angle(sys0, phi), st, n, dt, solver=GenericRK4())
@@ -114,7 +115,7 @@ advance_generic_batch = jax.jit(jax.vmap(_advance_one_generic, in_axes=(None, 0,
 
 
 def _advance_one_plain(sys0, phi, st, n, dt):
-    """The naive method with the RK4 step written out (``granjax.rk4.rk4_step``, the same
+    """The naive method with the RK4 step written out (``granjax.integrators.rk4.rk4_step``, the same
     tableau, vector field ``naive._vector_field`` and wrap ``naive._wrap``) instead of
     ``diffrax.ClassicalRK4().step``, whose stages run in an inner ``eqxi.while_loop``
     (diffrax's ERK implementation): the measured cost of that loop. Returns (theta, omega,
@@ -495,9 +496,9 @@ def _markdown(res: dict, quick: bool) -> str:
           "'limit (GEMM)' uses the numpy GEMM rate (the machine's best flop rate), 'limit (loop)' "
           "the in-cache scalar product loop.", "",
           "## Naive RK4: JAX (vmapped) vs numba", "",
-          "'JAX' is `granjax.naive.advance`: the diffrax solver `granjax.rk4.ClassicalRK4` "
+          "'JAX' is `granjax.integrators.naive.advance`: the diffrax solver `granjax.integrators.rk4.ClassicalRK4` "
           "(an `AbstractSolver` whose `step` unrolls the four stages); 'JAX plain' is the same "
-          "vector field, tableau and wrap with `granjax.rk4.rk4_step` called directly, without "
+          "vector field, tableau and wrap with `granjax.integrators.rk4.rk4_step` called directly, without "
           "the solver class (`_advance_one_plain`): the two should cost the same.", "",
           "| dtype | N | B | dt | steps | JAX us / angle-step | JAX plain us / angle-step | "
           "numba us / angle-step | numba / JAX | numba / JAX plain | "
@@ -531,7 +532,7 @@ def _markdown(res: dict, quick: bool) -> str:
               f"| fusions | {row('fusions')} | | |", "",
               "diffrax's generic explicit RK step runs its stages in an inner `eqxi.while_loop` "
               "(stage buffers written by dynamic-update-slice), so XLA cannot fuse across stages. "
-              "That is why `granjax.rk4.ClassicalRK4` is its own `diffrax.AbstractSolver` with the "
+              "That is why `granjax.integrators.rk4.ClassicalRK4` is its own `diffrax.AbstractSolver` with the "
               "stages unrolled (same tableau, same numbers to round-off: `tests/test_rk4.py`)."]
     nf = [r for r in res["naive"] if not r["finite"]]
     L += ["", f"Runs with a non-finite end state: {len(nf)} "

@@ -36,7 +36,8 @@ import time
 import jax.numpy as jnp
 import numpy as np
 
-from granjax import exact, model, stickslip
+from granjax import exact, model
+from granjax.integrators import stickslip
 from granjax.drivers import SimulationError, simulate
 from granjax.params import Params, RunSpec, dt_stability_limit
 from granjax.system import make_system

@@ -16,7 +16,8 @@ __version__ = "0.1.0"
 
 from .params import Params, RunSpec, REFERENCE, dt_stability_limit, imex_stability_limit  # noqa: E402
 from .drivers import SimulationError, Result, simulate, sweep, run_pile, enable_x64  # noqa: E402
-from . import exact, model, sensitivity  # noqa: E402
+from . import exact, model
+from . import sensitivity  # noqa: E402
 
 __all__ = ["Params", "RunSpec", "REFERENCE", "dt_stability_limit", "imex_stability_limit", "SimulationError", "Result",
            "simulate", "sweep", "run_pile", "enable_x64", "exact", "model", "sensitivity",

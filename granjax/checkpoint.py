@@ -45,7 +45,7 @@ def _canonical(obj) -> str:
 @functools.lru_cache(maxsize=1)
 def provenance() -> dict:
     """Package versions and git revision of the running code (computed once per process)."""
-    from .reproduce import git_revision, versions  # stdlib + numpy only at import
+    from .reproduce.core import git_revision, versions  # stdlib + numpy only at import
 
     return dict(versions=versions(), git=git_revision())
 

@@ -31,7 +31,8 @@ import jax.numpy as jnp
 from jax import lax
 import numpy as np
 
-from . import checkpoint as _ckpt, imex, model, naive, sharding, stickslip
+from . import checkpoint as _ckpt, model, sharding
+from .integrators import imex, naive, stickslip
 from .observables import summarize
 from .params import Params, RunSpec, validate_finite
 from .system import PileState, System, make_system

@@ -238,7 +238,7 @@ def _fig7(a, meta):
 
 
 def _sets_fig(a, meta, labels):
-    from .fits import divergence_model
+    from .reproduce.fits import divergence_model
 
     fig, ax = _new()
     ax = ax[0][0]
@@ -360,7 +360,7 @@ def _full_compare(a, meta):
     """Full model (Eqs. 3-6) vs Eq. (7): N = 1 exactly (velocity, effective rho), then per N the
     flow depth along the descending staircase (error bars: replicas; shaded: the phi_d bracket
     of the full model; markers on H_b = N/2: phi_c) and velocity profiles at a few angles."""
-    from .fits import divergence_model
+    from .reproduce.fits import divergence_model
 
     nums = meta.get("numbers", {})
     one = nums.get("one_grain", {})

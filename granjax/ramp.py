@@ -44,7 +44,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import checkpoint, model, stickslip
+from . import checkpoint, model
+from .integrators import stickslip
 from .drivers import (SimulationError, _Carry, _Progress, _advance_chunk, _dtype,
                       _raise_if_bad, _split_run, _start, _traced_run)
 from .observables import flow_measures, summarize

@@ -6,7 +6,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import exact, model, naive, stickslip
+from . import exact, model
+from .integrators import naive, stickslip
 from .params import Params
 from .system import make_system
 

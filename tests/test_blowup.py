@@ -26,7 +26,7 @@ def test_a_stalled_run_stops_and_is_raised(monkeypatch):
     # the run must stop there (time not advanced past it), be flagged, and be raised.
     import jax
 
-    from granjax import stickslip
+    from granjax.integrators import stickslip
     from granjax.drivers import initial_state
     from granjax.system import make_system
 

@@ -81,8 +81,8 @@ def test_fixed_window_keeps_a_phase_term_and_smooth_window_removes_it(exact_grad
 
 
 def test_naive_step_is_the_library_naive_scheme():
-    """``sensitivity.naive_step`` (jvp-able) reproduces ``granjax.naive.advance`` (diffrax)."""
-    from granjax import naive, stickslip
+    """``sensitivity.naive_step`` (jvp-able) reproduces ``granjax.integrators.naive.advance`` (diffrax)."""
+    from granjax.integrators import naive, stickslip
     from granjax.system import make_system
 
     th0, om0 = jnp.array([0.3]), jnp.array([-2.0])
@@ -213,7 +213,7 @@ def test_cli_grad_of_a_pile_defaults_to_the_ensemble_finite_difference(capsys, m
     tested in tests/test_shadowing.py)."""
     import json
 
-    from granjax import shadowing
+    from granjax.sensitivity import shadowing
 
     calls = []
 

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from jax import lax
 
-from granjax import Params, dt_stability_limit, imex, model, naive
+from granjax import Params, dt_stability_limit, model
+from granjax.integrators import imex, naive
 from granjax.system import constrained_inverse, make_system
 
 from benchmarks.throughput import naive_state

@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 from granjax import Params, RunSpec, exact
-from granjax import nilss
-from granjax import shadowing as sh
+from granjax.sensitivity import nilss
+from granjax.sensitivity import shadowing as sh
 
 
 def test_lorenz_dz_drho():

@@ -21,7 +21,7 @@ import pytest  # noqa: E402
 
 from granjax import cli, ramp  # noqa: E402
 from granjax import reproduce as R  # noqa: E402
-from granjax.fits import divergence_model, fit_divergence, fit_points  # noqa: E402
+from granjax.reproduce.fits import divergence_model, fit_divergence, fit_points  # noqa: E402
 
 
 # ------------------------------------------------------------------ the fit of Figs. 9 and 10

@@ -183,7 +183,7 @@ def test_reproduce_sweep_refuses_a_checkpoint_of_another_sweep(tmp_path):
 def test_full_compare_staircases_are_checkpointed_and_resumed(tmp_path, monkeypatch):
     """The full-model comparison stage of `granjax reproduce`: each finished staircase (one N,
     one model) is saved; a resumed run loads them (runs nothing) and gives the same arrays."""
-    from granjax import compare_full as C
+    from granjax.full import compare as C
 
     piles = {3: dict(phis=[30.0, 18.0], t_transient=2.0, t_average=2.0, replicas=1, batches=2)}
     kw = dict(dt=0.01, seed=0, energy_tol=1e-10, rho_paper=0.6, checkpoint=tmp_path)

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from granjax import Params, RunSpec, exact
-from granjax import shadowing as sh
+from granjax.sensitivity import shadowing as sh
 
 P = Params.from_degrees(N=1, phi=24.0)
 TAU, NSUB = 10.0, 5

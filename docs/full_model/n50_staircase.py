@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 
 import granjax
-from granjax import compare_full as C
-from granjax.compare_full import one_grain_table
+from granjax.full import compare as C
+from granjax.full.compare import one_grain_table
 
 STYLES = {"full": ("k", "o", "-", "full model, Eqs. (5)-(6)"),
           "rho1": ("tab:blue", "s", "--", "Eq. (7), rho = 1"),

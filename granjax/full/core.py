@@ -64,14 +64,14 @@ import jax.scipy.linalg as jsl
 import numpy as np
 from jax import lax
 
-from . import drivers, model
-from .drivers import Result, SimulationError
-from .params import Params, RunSpec
-from .rk4 import rk4_step
-from .stickslip import (MAX_ITER_PER_STEP, SLIP_MARGIN, THETA_CATCH, _argmin_mask,
+from .. import drivers, model
+from ..drivers import Result, SimulationError
+from ..params import Params, RunSpec
+from ..integrators.rk4 import rk4_step
+from ..integrators.stickslip import (MAX_ITER_PER_STEP, SLIP_MARGIN, THETA_CATCH, _argmin_mask,
                         _crossing_candidates, _first_crossing, _horner, _horner_d, _pick,
                         _quintic, _slip_time)
-from .system import System, make_system
+from ..system import System, make_system
 
 __all__ = [
     "depth", "inertia", "cross_inertia", "inertial_force", "force", "printed_eq5_force",
@@ -918,7 +918,7 @@ def steady_point_full(params: Params, run: RunSpec, *, carries: list | None = No
     ``shocks``, ``catches``, ``slips``, ``dissipated``, ``budget`` (E_start - E_end -
     dissipated, relative to ``energy_scale(N)``), ``min_event_loss``, ``max_drift`` (relative),
     ``sub_steps_per_step``, ``rejected``."""
-    from .observables import summarize
+    from ..observables import summarize
     if np.ndim(params.phi) != 0:
         raise ValueError("steady_point_full takes one parameter set (scalar phi)")
     _check(params, run)

@@ -16,9 +16,9 @@ import equinox as eqx
 import jax.numpy as jnp
 from jax import lax
 
-from . import model
+from .. import model
 from .rk4 import ClassicalRK4
-from .system import PileState, System
+from ..system import PileState, System
 
 __all__ = ["advance", "step", "fixed_steps"]
 

@@ -127,7 +127,7 @@ def config(quick: bool, dt: float = 0.01, seed: int = 0) -> dict:
 def _full_compare_cfg(quick: bool) -> dict:
     """The ``full_compare`` stage: ``granjax.compare_full.plan`` (quick: N = 10, five angles,
     2 replicas, 30 + 30 time units; full: N = 10, 20, 50)."""
-    from .compare_full import plan
+    from ..full.compare import plan
     return plan(quick)
 
 
@@ -286,7 +286,7 @@ def versions() -> dict:
         except metadata.PackageNotFoundError:
             out[name] = None
     if out["granjax"] is None:
-        from . import __version__
+        from .. import __version__
         out["granjax"] = __version__ + " (source tree)"
     return out
 
@@ -371,18 +371,18 @@ class Reproduction:
 
     # -- helpers
     def _run(self, **kw):
-        from .params import RunSpec
+        from ..params import RunSpec
         c = self.cfg
         return RunSpec(dt=c["dt"], seed=c["seed"], **kw)
 
     def _params(self, N, phi, **over):
-        from .params import Params
+        from ..params import Params
         base = dict(N=N, phi=phi, phi_s=40.0, rho=1.0, J=0.5)
         base.update(over)
         return Params.from_degrees(**base)
 
     def _bar(self, stage, total_steps):
-        from .drivers import _Progress
+        from ..drivers import _Progress
         return _Progress(total_steps, f"{_stage_name(stage):<12}", self.progress)
 
     def _sweep(self, stage, N, phis, s, over=None, protocol="descending"):
@@ -391,7 +391,7 @@ class Reproduction:
         end of the previous one (a staircase ramp: the deep layers, set moving by a random
         start, need thousands of time units to stop at low angles otherwise); ``random``: a
         fresh random start at every angle."""
-        from .ramp import steady_point
+        from ..ramp import steady_point
         run = self._run(t_transient=s["t_transient"], t_average=s["t_average"],
                         replicas=s["replicas"], batches=s["batches"])
         for phi in phis:
@@ -453,7 +453,7 @@ class Reproduction:
         return res
 
     def _snapshot(self):
-        from .ramp import steady_point
+        from ..ramp import steady_point
         s = self.cfg["snapshot"]
         p = self._params(s["N"], s["phi"])
         run = self._run(t_transient=s["t_transient"], t_average=s["t_average"],
@@ -485,7 +485,7 @@ class Reproduction:
         return d / f"{name}.npz"
 
     def _ramp(self, label, N, start, **kw):
-        from .ramp import ramp
+        from ..ramp import ramp
         run = self._run(start=start)
         return ramp(self._params(N, kw["phi_from_deg"]), run, checkpoint=self._ckpt(label),
                     resume=self.resume, progress=self.progress, label=f"{label:<12}", **kw) | \
@@ -505,7 +505,7 @@ class Reproduction:
 
     def _full_compare(self):
         """Both models along the same descending staircase (``granjax.compare_full``)."""
-        from .compare_full import figure_data
+        from ..full.compare import figure_data
         s = self.cfg["full_compare"]
         steps = sum(len(p["phis"]) * p["replicas"] * 3 * round((p["t_transient"] + p["t_average"]) / self.cfg["dt"])
                     for p in s["piles"].values())
@@ -537,7 +537,7 @@ _SEP = "__"  # entry names in a points checkpoint: p{i}__{key}[__{sub}]
 def _save_points(path, pts: list, settings: dict) -> None:
     """Checkpoint the finished angles of a steady sweep (``ramp.steady_point`` dicts, in
     sweep order), their replicas' end states included, atomically (``checkpoint.save``)."""
-    from . import checkpoint
+    from .. import checkpoint
 
     arrays = {}
     for i, pt in enumerate(pts):
@@ -559,8 +559,8 @@ def _load_points(path, settings: dict, params, run) -> tuple[dict, list | None]:
     another sweep (nothing is written)."""
     import jax.numpy as jnp
     import jax
-    from . import checkpoint
-    from .ramp import start
+    from .. import checkpoint
+    from ..ramp import start
 
     f = checkpoint.load(path, settings, required=("n_points",))
     template = start(params, run, 0)
@@ -591,7 +591,7 @@ def _load_points(path, settings: dict, params, run) -> tuple[dict, list | None]:
 
 
 def _run_echo(run) -> dict:
-    from .drivers import _run_echo as echo
+    from ..drivers import _run_echo as echo
     d = echo(run)
     d["chunk"] = run.chunk
     return d
@@ -600,7 +600,7 @@ def _run_echo(run) -> dict:
 # ------------------------------------------------------------------------ figures: data
 
 def _one_grain(phis_deg, phi_s=40.0, rho=1.0, J=0.5):
-    from . import exact
+    from .. import exact
     v = np.asarray(exact.one_grain_mean_velocity(np.radians(phis_deg), math.radians(phi_s), rho, J))
     return v
 
@@ -755,7 +755,7 @@ def build(rep: Reproduction, fig: str) -> tuple[dict, dict, dict]:
                                                                        ranges={n: SETS[n][1] for n in names},
                                                                        run=rep.stage(("set", names[0]))["run"]))
     if fig == "fig11":
-        from . import exact
+        from .. import exact
         pt = rep.stage("snapshot")
         s = cfg["snapshot"]
         N = s["N"]
@@ -780,7 +780,7 @@ def build(rep: Reproduction, fig: str) -> tuple[dict, dict, dict]:
         st = classify_top(r["hops_last"])  # (A, R)
         counts = np.stack([(st == i).sum(-1) for i in range(len(STATES))], -1)  # (A, 5)
         ramp_state = classify_top(rr["hops"])
-        from . import exact
+        from .. import exact
         phi_d1 = math.degrees(float(exact.one_grain_threshold(math.radians(40.0), 1.0, 0.5)))
         rest_all = counts[:, 0] == counts.sum(-1)
         below = r["phis"][rest_all]
@@ -961,7 +961,7 @@ def load_figure(path) -> tuple[str, dict, dict]:
 
 def redraw(path, png: str | os.PathLike | None = None) -> Path:
     """Draw the figure of DIR/fig from its data (no simulation); returns the PNG path."""
-    from . import plots
+    from .. import plots
     fig, arrays, meta = load_figure(path)
     p = Path(path)
     p = p.parent if p.is_file() else p

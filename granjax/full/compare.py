@@ -42,7 +42,7 @@ def _rho_fit_velocity(v_target, phi, phi_s, J):
     """rho of Eq. (7) (N = 1) giving the mean velocity v_target at phi; NaN if none."""
     from scipy.optimize import brentq
 
-    from . import exact
+    from .. import exact
     if not np.isfinite(v_target):
         return float("nan")
     grid = np.geomspace(0.02, 20.0, 80)
@@ -60,7 +60,8 @@ def one_grain_table(phi_s, J, phis_deg):
     the rho of Eq. (7) that matches the velocity at each angle, and both thresholds."""
     from scipy.optimize import brentq
 
-    from . import exact, full
+    from .. import exact
+    from . import core as full
     rho_paper = math.sin(phi_s) ** 2 / phi_s
     phis = np.radians(np.asarray(phis_deg, float))
     v_full = np.array([full.one_grain_full_mean_velocity(p, phi_s, J) for p in phis])
@@ -153,9 +154,10 @@ def compare(quick: bool = True, out: str | Path = "compare_full_out", *, phi_s_d
     meta.json: the figure ``full_compare`` of ``granjax reproduce``, same drawer) and
     ``out/compare_full.json`` (the numbers, plus the simulated N = 1 check). Returns that
     JSON dict."""
-    from . import drivers, full
-    from . import reproduce as R
-    from .params import Params, RunSpec
+    from .. import drivers
+    from . import core as full
+    from ..reproduce import core as R
+    from ..params import Params, RunSpec
     drivers.enable_x64()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -197,7 +199,7 @@ def compare(quick: bool = True, out: str | Path = "compare_full_out", *, phi_s_d
 def renumber(out: str | Path) -> dict:
     """Recompute the numbers (phi_d brackets, phi_half, fits) of ``out/full_compare`` from its
     data alone (no simulation) and rewrite its meta.json, PNG and ``out/compare_full.json``."""
-    from . import reproduce as R
+    from ..reproduce import core as R
     out = Path(out)
     _, arrays, meta = R.load_figure(out / "full_compare")
     for N in np.asarray(arrays["Ns"]).tolist():
@@ -276,7 +278,8 @@ def staircase(model: str, params, phis_deg, run, *, energy_tol=None, bar=None, s
     (A,) (at least half the replicas still moving in the last batch), flowing_replicas (A, R),
     and for the full model its per-point diagnostics (shocks, min_event_loss, max_drift,
     budget, sub_steps_per_step, rejected: (A, R))."""
-    from . import full, ramp
+    from . import core as full
+    from .. import ramp
     phis = np.asarray(phis_deg, float)
     pts, carries = {}, None
     for phi in sorted(phis.tolist(), reverse=True):
@@ -315,7 +318,7 @@ def pile_numbers(phis_deg, r: dict, N: int) -> dict:
     """phi_d bracket, phi_c (H_b = N/2, with its spread) and the guideline fit
     H_b = alpha sin(phi)/sin(phi_c - phi) (``granjax.reproduce._fit_set``: ``granjax.fits``
     over the flowing, unsaturated points, errors floored at 5 %) of one staircase."""
-    from .reproduce import _fit_set
+    from ..reproduce.core import _fit_set
     phis = np.asarray(phis_deg, float)
     o = np.argsort(phis)  # the helpers below read the grid in increasing angle
     H, H_err, flowing = (np.asarray(r[k])[o] for k in ("H_b", "H_b_err", "flowing"))
@@ -346,8 +349,8 @@ def compare_piles(Ns_spec: dict, *, phi_s_deg=40.0, J=0.5, dt=0.01, seed=0, ener
     atomically (``granjax.checkpoint``, ``full_compare_N{N}_{model}.npz``, with its settings),
     and with ``resume`` a staircase whose file exists is loaded instead of run (a file of other
     settings is refused: ``CheckpointError``, nothing overwritten)."""
-    from . import checkpoint as ck
-    from .params import Params, RunSpec
+    from .. import checkpoint as ck
+    from ..params import Params, RunSpec
     arrays, nums = {}, {}
     for N, s in Ns_spec.items():
         N = int(N)

@@ -87,9 +87,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from . import model
+from .. import model
 from .naive import _wrap, fixed_steps
-from .system import PileState, System, chain_solve_tridiagonal, spd_inverse
+from ..system import PileState, System, chain_solve_tridiagonal, spd_inverse
 
 __all__ = ["advance", "step", "friction_substep", "verlet_substep", "shifted_solve",
            "shifted_solve_dense"]

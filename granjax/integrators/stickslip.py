@@ -44,9 +44,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from . import model
+from .. import model
 from .rk4 import rk4_step
-from .system import PileState, System, constrained_inverse
+from ..system import PileState, System, constrained_inverse
 
 __all__ = ["init_state", "advance", "refresh", "settle", "SLIP_MARGIN", "MAX_ITER_PER_STEP"]
 

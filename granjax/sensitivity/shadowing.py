@@ -60,11 +60,11 @@ import jax.numpy as jnp
 from jax import lax
 import numpy as np
 
-from . import stickslip
-from .drivers import SimulationError, _Carry, _advance, _advance_chunk, _check_inputs, _start
-from .params import Params, RunSpec, validate_finite
-from .system import make_system
-from .sensitivity import PARAMETERS, _check_wrt, flow_measures
+from ..integrators import stickslip
+from ..drivers import SimulationError, _Carry, _advance, _advance_chunk, _check_inputs, _start
+from ..params import Params, RunSpec, validate_finite
+from ..system import make_system
+from .core import PARAMETERS, _check_wrt, flow_measures
 
 __all__ = ["OBSERVABLES", "PARAMETERS", "DEFAULT_STEPS", "flow_observable", "windowed_gradient",
            "fd_gradient", "prepare_states", "finite_difference", "trajectory_gradient", "lyapunov"]

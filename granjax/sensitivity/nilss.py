@@ -70,8 +70,8 @@ import numpy as np
 import scipy.sparse as sps
 import scipy.sparse.linalg as spsl
 
-from .params import Params, RunSpec
-from .sensitivity import _check_wrt
+from ..params import Params, RunSpec
+from .core import _check_wrt
 from .shadowing import (_as_float, _check_observable, _dynamics, _observable_fns, _raise_if_bad,
                         _segment, _sem, _steps, _with)
 

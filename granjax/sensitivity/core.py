@@ -62,10 +62,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from . import exact, naive, stickslip
-from .drivers import SimulationError, _check_inputs, run_pile
-from .params import Params, RunSpec
-from .system import make_system
+from .. import exact
+from ..integrators import naive, stickslip
+from ..drivers import SimulationError, _check_inputs, run_pile
+from ..params import Params, RunSpec
+from ..system import make_system
 
 __all__ = ["OBSERVABLES", "PARAMETERS", "METHODS", "UNITS", "flow_measures", "observable_of",
            "observables_of", "one_grain_observables", "one_grain_jacobian", "mean_observable",
@@ -170,7 +171,7 @@ def observables_of(params: Params, run: RunSpec, key=None, *, loop_kind: str = "
     This is the average over a *finite* window; for the chaotic pile its derivative grows like
     exp(lambda t_average) and is not the derivative of the long-time average (module docstring).
     """
-    from .drivers import batch_lengths
+    from ..drivers import batch_lengths
 
     lengths = np.asarray(batch_lengths(run), float) * run.dt
     total = float(lengths.sum())
@@ -599,7 +600,7 @@ def _periodic(params, run, observable, wrt, mode, key, checkpoints):
     vals, jac = one_grain_jacobian(params, run, key, mode=mode, checkpoints=checkpoints)
     if (not np.isfinite(vals["v_periodic"]).all() or float(vals["periods"]) < 2 * run.replicas
             or int(vals["catches"]) > 0):
-        from .exact import one_grain_threshold
+        from ..exact import one_grain_threshold
         thr = math.degrees(float(one_grain_threshold(params.phi_s, params.rho, params.J)))
         raise ValueError(
             f"phi = {math.degrees(float(params.phi)):g} deg: the grain was caught in a trap or "
