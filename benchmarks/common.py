@@ -19,6 +19,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from granjax.provenance import jsonable
+
 
 def _cpu_model() -> str:
     try:
@@ -107,21 +109,6 @@ def env_markdown(env: dict) -> str:
     ])
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.ndarray, jax.Array)):
-        return _jsonable(np.asarray(x).tolist())
-    if isinstance(x, (np.bool_, bool)):
-        return bool(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, (np.floating, float)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    return x
 
 
 def write_outputs(out_dir: str | Path, name: str, env: dict, payload: dict, markdown: str) -> tuple[Path, Path]:
@@ -130,7 +117,7 @@ def write_outputs(out_dir: str | Path, name: str, env: dict, payload: dict, mark
     env = dict(env, loadavg_end=loadavg())
     md_path, js_path = out / f"{name}.md", out / f"{name}.json"
     md_path.write_text(markdown.replace("@@ENV@@", env_markdown(env)))
-    js_path.write_text(json.dumps(_jsonable(dict(environment=env, **payload)), indent=1) + "\n")
+    js_path.write_text(json.dumps(jsonable(dict(environment=env, **payload)), indent=1) + "\n")
     return md_path, js_path
 
 

@@ -1,13 +1,13 @@
 """Cost of the accurate ``stickslip`` integrator against the ``naive`` baseline.
 
-Both are timed through the library's own driver path, ``drivers._advance`` (chunks of
+Both are timed through the library's own driver path, ``drivers.advance`` (chunks of
 ``RunSpec.chunk`` steps with the energy and blow-up checks, and for stickslip the constrained
 inverse recomputed after each chunk): the code ``simulate`` and
 ``sweep`` run, overheads included.
 
 Protocol (per angle, one process, compilation excluded):
 
-1. A random start (``drivers._start``, replica 0 of ``seed``) and a transient of
+1. A random start (``drivers.start``, replica 0 of ``seed``) and a transient of
    ``t_transient`` time units with ``stickslip``; its wall time and counters are recorded.
 2. The SAME prepared state is advanced by ``t_time`` time units by each method (for naive the
    held set is cleared, as ``initial_state`` does for that method; the angles and velocities
@@ -43,7 +43,7 @@ from jax import lax
 
 from granjax.params import Params, RunSpec, dt_stability_limit
 from granjax import drivers, model
-from granjax.integrators import naive, stickslip
+from granjax.integrators import events, naive, stickslip
 from granjax.integrators.rk4 import rk4_step
 from granjax.system import make_system
 
@@ -68,7 +68,7 @@ def _catch_kw(run: RunSpec) -> dict:
 
 
 def _make_fns(params: Params, run: RunSpec, n_tr: int, n_time: int, batched: bool):
-    """The library's own driver path (``drivers._advance``: chunks of ``run.chunk`` steps,
+    """The library's own driver path (``drivers.advance``: chunks of ``run.chunk`` steps,
     energy and blow-up checks, P recomputed after each chunk), laid out
     over a batch as ``RunSpec.batching`` says: what ``simulate`` and ``sweep`` execute."""
     run_nv = RunSpec(dt=run.dt, method="naive", chunk=run.chunk)
@@ -76,9 +76,9 @@ def _make_fns(params: Params, run: RunSpec, n_tr: int, n_time: int, batched: boo
                      chunk=run.chunk, batching="vmap")
 
     def make(r: RunSpec, n: int, layout: str):
-        one = lambda p, c: drivers._advance(make_system(p, trap=True), c, n, r, "lax")
+        one = lambda p, c: drivers.advance(make_system(p, trap=True), c, n, r, "lax")
         if batched:
-            return jax.jit(lambda c: drivers._over_batch(one, params, c, layout))
+            return jax.jit(lambda c: drivers.over_batch(one, params, c, layout))
         return jax.jit(lambda c: one(params, c))
 
     fns = dict(transient=make(run, n_tr, run.batch_layout),
@@ -120,7 +120,7 @@ def measure(phi_deg: float, cfg: dict, batched: bool) -> dict:
     T_tr, T = n_tr * dt, n_time * dt
     B = cfg["batch"] if batched else 1
     base = jax.random.PRNGKey(cfg["seed"])
-    start = lambda k: drivers._start(sys, k, run, "lax")
+    start = lambda k: drivers.start(sys, k, run, "lax")
     if batched:
         keys = jnp.stack([jax.random.fold_in(base, r) for r in range(B)])
         c0 = jax.vmap(start)(keys)
@@ -217,19 +217,19 @@ def anatomy(params: Params, st, dt: float, n: int, reps: int) -> dict:
     sys = make_system(params)
     P = st.P
     rate = lambda om: model.dissipation_rate(om, sys.rho)
-    f = lambda y: (y[1], stickslip._acc(sys, P, y[0], y[1]), rate(y[1]))
+    f = lambda y: (y[1], stickslip.acceleration(sys, P, y[0], y[1]), rate(y[1]))
 
     def loop(level):
         def body(_, c):
             th, om, D, acc, react = c
             th1, om1, D1 = rk4_step(f, (th, om, D), (om, acc, rate(om)), dt)
-            a1 = stickslip._acc(sys, P, th1, om1)
-            r1 = stickslip._reaction(sys, a1, st.held) if level >= 1 else react
+            a1 = stickslip.acceleration(sys, P, th1, om1)
+            r1 = stickslip.reaction(sys, a1, st.held) if level >= 1 else react
             if level >= 2:
-                cq = stickslip._quintic(th, om, acc, th1, om1, a1, dt)
-                hit, _, _, _ = stickslip._crossing_candidates(cq, sys.phi_s, ~st.held)
+                cq = events.quintic(th, om, acc, th1, om1, a1, dt)
+                hit, _, _, _ = events.crossing_candidates(cq, sys.phi_s, ~st.held)
                 hit = hit | jnp.any(st.held & ((r1 > sys.upper) | (r1 < sys.lower)
-                                               | (stickslip._violation(sys, react, st.held) > 0)))
+                                               | (stickslip.violation(sys, react, st.held) > 0)))
                 th1 = th1 + jnp.where(hit, 1e-300, 0.0)  # keep the tests alive
             return 0.999 * th1, 0.999 * om1, D1, a1, r1
         c0 = (st.theta, st.omega, st.dissipated, st.acc, st.react)

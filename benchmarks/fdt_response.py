@@ -80,7 +80,7 @@ def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
     from jax import lax
     from granjax.sensitivity import shadowing as sh
     from granjax.integrators import stickslip
-    from granjax.drivers import _advance_chunk
+    from granjax.drivers import advance_chunk
     from granjax.params import Params, RunSpec
     from granjax.system import make_system
 
@@ -99,7 +99,7 @@ def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
         """delta F_omega for each p in wrt (jvp of the acceleration), and div delta F."""
         out = []
         for w in wrt:
-            f = lambda v: stickslip._acc(make_system(params.replace(**{w: v})), st.P, st.theta, st.omega)
+            f = lambda v: stickslip.acceleration(make_system(params.replace(**{w: v})), st.P, st.theta, st.omega)
             out.append(jax.jvp(f, (getattr(params, w),), (jnp.ones_like(getattr(params, w)),))[1])
         sys_ = make_system(params)
         div_rho = -2.0 * jnp.sum(jnp.diagonal(st.P) * sys_.W * jnp.abs(st.omega))
@@ -110,7 +110,7 @@ def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
         sys_ = make_system(params)
 
         def body(cc, _):
-            cc = _advance_chunk(sys_, cc, sub, dyn, "lax")
+            cc = advance_chunk(sys_, cc, sub, dyn, "lax")
             st = cc.st
             d, dv = dF(params, st)
             return cc, (st.theta, st.omega, sys_.displacement(st.theta, st.k), d, dv, st.held)

@@ -280,7 +280,7 @@ def _markdown(res, quick) -> str:
          f"{' (quick smoke run: not a measurement)' if quick else ''}", "", "@@ENV@@", "",
          f"`granjax.naive` (diffrax RK4, friction explicit) against `granjax.imex` (Strang "
          f"splitting: Verlet for gravity, linearly implicit midpoint friction with O(N) "
-         f"block-tridiagonal solves), both re-indexing with `naive._wrap`. Reference case, "
+         f"block-tridiagonal solves), both re-indexing with `naive.wrap`. Reference case, "
          f"phi = {cfg['phi']:g} deg, {cfg['replicas']} flowing starts (random start + "
          f"{cfg['t_prep']:g} t.u. of RK4). Stable dt: doubling then {cfg['bisect']} bisections, "
          f"blow-up = non-finite or |theta'| dt > phi_s within {cfg['t_probe']:g} t.u. Usable dt = "

@@ -77,11 +77,11 @@ def jvp_piece(sys, st, v, n_steps, dt, method: str = "stickslip"):
 
 def driver_advance(params: Params, c, n_steps, dt, method: str = "stickslip"):
     """Advance one carry by ``n_steps`` grid steps of ``dt`` with simulate's own compiled
-    program (``drivers._advance_batch`` on a batch of one: chunks, refresh, checks; dt and
+    program (``drivers.advance_batch`` on a batch of one: chunks, refresh, checks; dt and
     n_steps traced), so the benchmarks share its compilation with ``simulate``/``sweep``."""
-    static, dyn = drivers._split_run(RunSpec(dt=dt, method=method))
+    static, dyn = drivers.split_run(RunSpec(dt=dt, method=method))
     cb = jax.tree_util.tree_map(lambda x: x[None], c)
-    out = drivers._advance_batch(drivers._batch_params(params, 1, 1), cb, jnp.asarray(n_steps),
+    out = drivers.advance_batch(drivers.batch_params(params, 1, 1), cb, jnp.asarray(n_steps),
                                  static, dyn)
     return jax.tree_util.tree_map(lambda x: x[0], out)
 
@@ -89,7 +89,7 @@ def driver_advance(params: Params, c, n_steps, dt, method: str = "stickslip"):
 def carry_of(sys, st):
     """A driver carry (energy check reset) around a state."""
     e = sys.energy(st.theta, st.omega, st.k)
-    return drivers._Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype),
+    return drivers.Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype),
                           bad=jnp.array(False))
 
 
@@ -135,7 +135,7 @@ def prepared_states(params: Params, run: RunSpec, replicas: int, t_transient: fl
     n_tr = run.n_steps(t_transient)
     out, t0 = [], time.perf_counter()
     for r in range(replicas):
-        c = drivers._start(sys, jax.random.fold_in(base, r), run, "lax")
+        c = drivers.start(sys, jax.random.fold_in(base, r), run, "lax")
         c = driver_advance(params, c, n_tr, run.dt, "stickslip")
         if bool(c.bad) or int(c.st.stalled):
             raise drivers.SimulationError(f"transient of replica {r} blew up or stalled")

@@ -302,8 +302,8 @@ def _long_child() -> None:
     import sys
     jax.config.update("jax_enable_x64", True)
     cfg, lengths = json.loads(sys.stdin.read())
-    from .common import _jsonable
-    print("@@JSON@@" + json.dumps(_jsonable(_long_runs(cfg, lengths))))
+    from granjax.provenance import jsonable
+    print("@@JSON@@" + json.dumps(jsonable(_long_runs(cfg, lengths))))
 
 
 def case_long(cfg):

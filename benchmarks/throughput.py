@@ -116,18 +116,18 @@ advance_generic_batch = jax.jit(jax.vmap(_advance_one_generic, in_axes=(None, 0,
 
 def _advance_one_plain(sys0, phi, st, n, dt):
     """The naive method with the RK4 step written out (``granjax.integrators.rk4.rk4_step``, the same
-    tableau, vector field ``naive._vector_field`` and wrap ``naive._wrap``) instead of
+    tableau, vector field ``naive.vector_field`` and wrap ``naive.wrap``) instead of
     ``diffrax.ClassicalRK4().step``, whose stages run in an inner ``eqxi.while_loop``
     (diffrax's ERK implementation): the measured cost of that loop. Returns (theta, omega,
     k, dissipated)."""
     sy = with_angle(sys0, phi)
-    f = lambda y: naive._vector_field(None, y, sy)
+    f = lambda y: naive.vector_field(None, y, sy)
 
     def body(_, c):
         th, om, k, D = c
         y0 = (th, om, D)
         th, om, D = rk4_step(f, y0, f(y0), dt)
-        th, k = naive._wrap(th, k, sy.phi_s)
+        th, k = naive.wrap(th, k, sy.phi_s)
         return th, om, k, D
 
     return lax.fori_loop(0, n, body, (st.theta, st.omega, st.k, st.dissipated))

@@ -27,7 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["CheckpointError", "save", "load", "provenance", "tree_arrays", "tree_from_arrays"]
+from .provenance import provenance
+
+__all__ = ["CheckpointError", "save", "load", "tree_arrays", "tree_from_arrays"]
 
 # Packages whose versions fix the arithmetic: a checkpoint written under other versions is
 # refused (resuming could not promise the numbers of an uninterrupted run).
@@ -42,12 +44,6 @@ def _canonical(obj) -> str:
     return json.dumps(obj, sort_keys=True, default=str)
 
 
-@functools.lru_cache(maxsize=1)
-def provenance() -> dict:
-    """Package versions and git revision of the running code (computed once per process)."""
-    from .reproduce.core import git_revision, versions  # stdlib + numpy only at import
-
-    return dict(versions=versions(), git=git_revision())
 
 
 def save(path, arrays: dict, settings: dict, **scalars) -> None:

@@ -383,7 +383,7 @@ def _clean(x):
 def _provenance() -> dict:
     """What makes a results file traceable: package versions and git revision (the same
     entries as a checkpoint's and as ``granjax reproduce``'s meta.json)."""
-    from .checkpoint import provenance
+    from .provenance import provenance
 
     return dict(provenance())
 

@@ -34,6 +34,8 @@ import numpy as np
 from . import checkpoint as _ckpt, model, sharding
 from .integrators import imex, naive, stickslip
 from .observables import summarize
+from .progress import Progress
+from .provenance import jsonable
 from .params import Params, RunSpec, validate_finite
 from .system import PileState, System, make_system
 
@@ -53,7 +55,7 @@ def enable_x64() -> None:
     jax.config.update("jax_enable_x64", True)
 
 
-def _dtype():
+def default_dtype():
     return jnp.result_type(float)
 
 
@@ -63,7 +65,7 @@ def initial_state(sys: System, key, run: RunSpec, loop_kind: str = "lax") -> Pil
     """``random``: theta_n ~ U(-phi_s, phi_s), theta'_n ~ -omega0 U(0, 1) (downhill), nothing
     held. ``rest``: every layer in its trap (theta_n = -phi_s, theta'_n = 0), held (no-trap
     model: nothing can be held, so it starts at theta = -phi_s with zero velocity, free)."""
-    N, dtype = sys.N, _dtype()
+    N, dtype = sys.N, default_dtype()
     if run.start == "random":
         k1, k2 = jax.random.split(key)
         theta = jax.random.uniform(k1, (N,), dtype, -1.0, 1.0) * sys.phi_s
@@ -81,14 +83,14 @@ def initial_state(sys: System, key, run: RunSpec, loop_kind: str = "lax") -> Pil
 
 # ------------------------------------------------------------------------ chunked advance
 
-class _Carry(eqx.Module):
+class Carry(eqx.Module):
     st: PileState
     e_prev: jax.Array
     max_rise: jax.Array
     bad: jax.Array  # non-finite, or |theta'| dt > phi_s (the step no longer resolves a cell)
 
 
-def _advance_chunk(sys: System, c: _Carry, n, run: RunSpec, loop_kind: str) -> _Carry:
+def advance_chunk(sys: System, c: Carry, n, run: RunSpec, loop_kind: str) -> Carry:
     if run.method == "naive":
         st = naive.advance(sys, c.st, n, run.dt)
     elif run.method == "imex":
@@ -100,28 +102,28 @@ def _advance_chunk(sys: System, c: _Carry, n, run: RunSpec, loop_kind: str) -> _
     e = sys.energy(st.theta, st.omega, st.k)
     finite = jnp.all(jnp.isfinite(st.theta)) & jnp.all(jnp.isfinite(st.omega)) & jnp.isfinite(e)
     too_fast = jnp.max(jnp.abs(st.omega)) * run.dt > sys.phi_s
-    return _Carry(st=st, e_prev=e, max_rise=jnp.maximum(c.max_rise, e - c.e_prev),
+    return Carry(st=st, e_prev=e, max_rise=jnp.maximum(c.max_rise, e - c.e_prev),
                   bad=c.bad | ~finite | too_fast)
 
 
-def _advance(sys: System, c: _Carry, n_steps, run: RunSpec, loop_kind: str) -> _Carry:
+def advance(sys: System, c: Carry, n_steps, run: RunSpec, loop_kind: str) -> Carry:
     """Advance by n_steps grid steps in chunks of ``run.chunk`` with a check after each.
     n_steps may be traced (one compilation for every length) or a Python int (scan: reverse-
     mode differentiable with loop_kind='checkpointed')."""
     full, rem = n_steps // run.chunk, n_steps % run.chunk
-    c = lax.fori_loop(0, full, lambda i, cc: _advance_chunk(sys, cc, run.chunk, run, loop_kind), c)
+    c = lax.fori_loop(0, full, lambda i, cc: advance_chunk(sys, cc, run.chunk, run, loop_kind), c)
     if isinstance(rem, int) and rem == 0:
         return c
-    return _advance_chunk(sys, c, rem, run, loop_kind)
+    return advance_chunk(sys, c, rem, run, loop_kind)
 
 
-def _start(sys: System, key, run: RunSpec, loop_kind: str) -> _Carry:
+def start(sys: System, key, run: RunSpec, loop_kind: str) -> Carry:
     st = initial_state(sys, key, run, loop_kind)
     e = sys.energy(st.theta, st.omega, st.k)
-    return _Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype), bad=jnp.array(False))
+    return Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype), bad=jnp.array(False))
 
 
-def _marks(sys: System, c: _Carry):
+def marks_of_carry(sys: System, c: Carry):
     return sys.displacement(c.st.theta, c.st.k)
 
 
@@ -139,18 +141,18 @@ def run_pile(params: Params, key, run: RunSpec, loop_kind: str = "lax") -> dict:
     hop counts at the window's ends, ``energy_start``, ``energy_end``, ``dissipated``,
     ``max_energy_rise``, ``bad``, ``stalled``, counters. Use under jit/vmap/grad
     (loop_kind='checkpointed' for reverse mode)."""
-    sys = make_system(params, trap=run.model == "trap", dtype=_dtype())
-    c = _start(sys, key, run, loop_kind)
+    sys = make_system(params, trap=run.model == "trap", dtype=default_dtype())
+    c = start(sys, key, run, loop_kind)
     e0 = c.e_prev
-    c = _advance(sys, c, run.n_steps(run.t_transient), run, loop_kind)
-    marks, k0 = [_marks(sys, c)], c.st.k
+    c = advance(sys, c, run.n_steps(run.t_transient), run, loop_kind)
+    marks, k0 = [marks_of_carry(sys, c)], c.st.k
     for nb in batch_lengths(run):
-        c = _advance(sys, c, nb, run, loop_kind)
-        marks.append(_marks(sys, c))
-    return _outputs(sys, c, e0, jnp.stack(marks), k0)
+        c = advance(sys, c, nb, run, loop_kind)
+        marks.append(marks_of_carry(sys, c))
+    return outputs(sys, c, e0, jnp.stack(marks), k0)
 
 
-def _outputs(sys, c: _Carry, e0, marks, k0):
+def outputs(sys, c: Carry, e0, marks, k0):
     st = c.st
     return dict(marks=marks, k0=k0, k1=st.k, energy_start=e0, energy_end=c.e_prev,
                 dissipated=st.dissipated, max_energy_rise=c.max_rise, bad=c.bad,
@@ -178,16 +180,16 @@ class Result:
     def to_json(self) -> dict:
         """The CLI's JSON object (lists and floats; NaN as None)."""
         s = self.stats
-        out = {k: _json(s[k]) for k in ("v_mean", "v_mean_err", "Q", "E", "H_b", "H_b_err",
+        out = {k: jsonable(s[k]) for k in ("v_mean", "v_mean_err", "Q", "E", "H_b", "H_b_err",
                                         "Gamma_b", "Gamma_b_err", "H_s", "H_s_err", "Gamma_s",
                                         "Gamma_s_err", "Q_err", "E_err")}
         raw = self.raw
         out.update(
-            hops=_json(np.sum(raw["k1"] - raw["k0"], axis=0).astype(int)),
-            energy_start=_json(np.sum(raw["energy_start"])),
-            energy_end=_json(np.sum(raw["energy_end"])),
-            dissipated=_json(np.sum(raw["dissipated"])),
-            max_energy_rise=_json(np.sum(np.maximum(raw["max_energy_rise"], 0.0))),
+            hops=jsonable(np.sum(raw["k1"] - raw["k0"], axis=0).astype(int)),
+            energy_start=jsonable(np.sum(raw["energy_start"])),
+            energy_end=jsonable(np.sum(raw["energy_end"])),
+            dissipated=jsonable(np.sum(raw["dissipated"])),
+            max_energy_rise=jsonable(np.sum(np.maximum(raw["max_energy_rise"], 0.0))),
             steps=int(np.max(raw["steps"])),
             sub_steps=int(np.sum(raw["n_iter"])),
             crossings=int(np.sum(raw["n_hops"])),
@@ -195,73 +197,39 @@ class Result:
             slips=int(np.sum(raw["n_slips"])),
             error_source=s["error_source"],
             wall_s=self.wall_s, compile_s=self.compile_s)
-        out.update({k: _json(v) for k, v in self.params.items()})
-        out.update({k: _json(v) for k, v in self.run.items()})
+        out.update({k: jsonable(v) for k, v in self.params.items()})
+        out.update({k: jsonable(v) for k, v in self.run.items()})
         return out
 
 
-def _json(x):
-    if isinstance(x, (np.ndarray, jax.Array)):
-        x = np.asarray(x)
-        if x.ndim == 0:
-            return _json(x.item())
-        return [_json(v) for v in x.tolist()]
-    if isinstance(x, (np.floating, float)):
-        x = float(x)
-        return x if math.isfinite(x) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    return x
 
 
-class _Progress:
-    """A minimal progress bar on stderr (no dependency)."""
-
-    def __init__(self, total: int, label: str, enabled: bool):
-        self.total, self.label, self.enabled = max(total, 1), label, enabled
-        self.done, self.t0 = 0, time.perf_counter()
-
-    def update(self, n: int):
-        self.done += n
-        if not self.enabled:
-            return
-        frac = min(self.done / self.total, 1.0)
-        el = time.perf_counter() - self.t0
-        eta = el / frac - el if frac > 0 else float("nan")
-        bar = "#" * int(30 * frac)
-        _sys.stderr.write(f"\r{self.label} [{bar:<30}] {100 * frac:5.1f}%  {el:6.1f}s elapsed, ~{eta:6.1f}s left")
-        _sys.stderr.flush()
-
-    def close(self):
-        if self.enabled:
-            _sys.stderr.write("\n")
-            _sys.stderr.flush()
 
 
-def _batch_params(params: Params, A: int, R: int) -> Params:
+def batch_params(params: Params, A: int, R: int) -> Params:
     """Leaves that vary over the A parameter sets become (A * R,) arrays (each set repeated
     for its R replicas); the others stay scalars, shared by the whole batch (so K, K^-1 are
     built once and the products are matrix-matrix, not a batch of matrix-vector)."""
     def f(x):
-        x = jnp.asarray(x, _dtype())
+        x = jnp.asarray(x, default_dtype())
         return jnp.repeat(jnp.broadcast_to(x, (A,)), R) if x.ndim else x
     return jax.tree_util.tree_map(f, params)
 
 
-def _axes(params: Params):
+def batch_axes(params: Params):
     return jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) else None, params)
 
 
-def _split_run(run: RunSpec):
+def split_run(run: RunSpec):
     """(what fixes the compiled code, what is a traced value): changing the seed, a duration,
     dt, v_catch or omega0 does not recompile."""
     static = (run.start, run.method, run.model, run.chunk, run.batching)
-    dyn = tuple(jnp.asarray(x, _dtype()) for x in (run.dt, run.v_catch, run.omega0,
+    dyn = tuple(jnp.asarray(x, default_dtype()) for x in (run.dt, run.v_catch, run.omega0,
                                                     run.theta_catch))
     return static, dyn
 
 
-def _traced_run(static, dyn) -> RunSpec:
+def traced_run(static, dyn) -> RunSpec:
     start, method, model_, chunk, batching = static
     dt, v_catch, omega0, theta_catch = dyn
     return RunSpec(dt=dt, v_catch=v_catch, omega0=omega0, theta_catch=theta_catch,
@@ -269,43 +237,43 @@ def _traced_run(static, dyn) -> RunSpec:
                    model=model_, chunk=chunk, batching=batching)
 
 
-def _over_batch(fn, params: Params, xs, layout: str):
+def over_batch(fn, params: Params, xs, layout: str):
     """fn(p, x) for every run of the batch: the leaves of ``params`` with a leading axis and
     of ``xs`` are the batch; scalar leaves are shared. ``layout`` "vmap" or "map" (see
     ``RunSpec.batching``)."""
     if layout == "vmap":
-        return jax.vmap(fn, in_axes=(_axes(params), 0))(params, xs)
+        return jax.vmap(fn, in_axes=(batch_axes(params), 0))(params, xs)
     batched, shared = eqx.partition(params, lambda x: jnp.ndim(x) > 0)
     return lax.map(lambda a: fn(eqx.combine(a[0], shared), a[1]), (batched, xs))
 
 
 @eqx.filter_jit
-def _start_batch(params: Params, keys, static, dyn):
-    run = _traced_run(static, dyn)
+def start_batch(params: Params, keys, static, dyn):
+    run = traced_run(static, dyn)
 
     def one(p, key):
-        sys = make_system(p, trap=run.model == "trap", dtype=_dtype())
-        return _start(sys, key, run, "lax")
-    return jax.vmap(one, in_axes=(_axes(params), 0))(params, keys)
+        sys = make_system(p, trap=run.model == "trap", dtype=default_dtype())
+        return start(sys, key, run, "lax")
+    return jax.vmap(one, in_axes=(batch_axes(params), 0))(params, keys)
 
 
 @eqx.filter_jit
-def _advance_batch(params: Params, carry: _Carry, n_steps, static, dyn):
-    run = _traced_run(static, dyn)
+def advance_batch(params: Params, carry: Carry, n_steps, static, dyn):
+    run = traced_run(static, dyn)
 
     def one(p, c):
-        sys = make_system(p, trap=run.model == "trap", dtype=_dtype())
-        return _advance(sys, c, n_steps, run, "lax")
-    return _over_batch(one, params, carry, run.batch_layout)
+        sys = make_system(p, trap=run.model == "trap", dtype=default_dtype())
+        return advance(sys, c, n_steps, run, "lax")
+    return over_batch(one, params, carry, run.batch_layout)
 
 
 @eqx.filter_jit
-def _marks_batch(params: Params, carry: _Carry):
+def marks_batch(params: Params, carry: Carry):
     return jax.vmap(lambda p, c: model.displacement(c.st.theta, c.st.k, p.phi_s),
-                    in_axes=(_axes(params), 0))(params, carry)
+                    in_axes=(batch_axes(params), 0))(params, carry)
 
 
-def _check_inputs(params: Params, run: RunSpec):
+def check_inputs(params: Params, run: RunSpec):
     if jnp.result_type(float) != jnp.float64:
         warnings.warn("granjax is running in float32 (JAX's default). float64 is the reference "
                       "precision: call granjax.enable_x64() before creating arrays.", stacklevel=3)
@@ -318,21 +286,21 @@ CHECKPOINT_FILE = "batch.npz"
 """Name of a batch's checkpoint inside the folder given as ``checkpoint=`` (``--resume DIR``)."""
 
 
-def _batch_settings(params: Params, run: RunSpec, A: int, R: int, n_tr: int, lengths) -> dict:
+def batch_settings(params: Params, run: RunSpec, A: int, R: int, n_tr: int, lengths) -> dict:
     """What fixes a batch's numbers (a checkpoint must carry the same): every parameter set,
     the replicas and seed, dt, the durations in steps, the method, layout and precision."""
-    return dict(kind="granjax.run_batch", params=[_param_echo(params, a) for a in range(A)],
-                replicas=R, run=_run_echo(run) | dict(chunk=run.chunk), transient_steps=n_tr,
-                batch_steps=list(lengths), dtype=str(np.dtype(_dtype())))
+    return dict(kind="granjax.run_batch", params=[param_echo(params, a) for a in range(A)],
+                replicas=R, run=run_echo(run) | dict(chunk=run.chunk), transient_steps=n_tr,
+                batch_steps=list(lengths), dtype=str(np.dtype(default_dtype())))
 
 
-def _host_rows(tree, n: int):
+def host_rows(tree, n: int):
     """The first ``n`` runs of every leaf, as numpy on this process."""
     return jax.tree_util.tree_map(lambda x: sharding.to_host(x)[:n], tree)
 
 
-def _check_head(c: _Carry, n: int):
-    """What ``_raise_if_bad`` reads, for the first ``n`` runs only (padding dropped)."""
+def check_head(c: Carry, n: int):
+    """What ``raise_if_bad`` reads, for the first ``n`` runs only (padding dropped)."""
     from types import SimpleNamespace
     h = lambda x: sharding.to_host(x)[:n]
     return SimpleNamespace(bad=h(c.bad), st=SimpleNamespace(stalled=h(c.st.stalled), t=h(c.st.t)))
@@ -361,34 +329,34 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     n = A * R
     mesh = sharding.make_mesh(devices)
     n_pad = sharding.padded_size(n, mesh)
-    flat = _batch_params(params, A, R)
+    flat = batch_params(params, A, R)
     base = jax.random.PRNGKey(run.seed)
     keys = jnp.stack([jax.random.fold_in(base, r) for r in range(R)] * A)
     n_tr = run.n_steps(run.t_transient)
     lengths = batch_lengths(run)
     total = n_tr + sum(lengths)
     show = progress if progress is not None else (_sys.stderr.isatty() and total * A * R > 2e5)
-    static, dyn = _split_run(run)
+    static, dyn = split_run(run)
     ck = None if checkpoint is None else Path(checkpoint) / CHECKPOINT_FILE
-    settings = _batch_settings(params, run, A, R, n_tr, lengths)
+    settings = batch_settings(params, run, A, R, n_tr, lengths)
     saved = (_ckpt.load(ck, settings, required=("done", "e0", "n_marks"))
              if ck is not None and ck.exists() else None)
     flat = sharding.put(sharding.pad_rows(flat, n_pad), mesh)
     keys = sharding.put(sharding.pad_rows(keys, n_pad), mesh)
 
     # Each device runs the one-device program on its block (sharding.over_devices).
-    def advance(c, m):
-        return sharding.over_devices(lambda p, cc, nn, d: _advance_batch(p, cc, nn, static, d),
+    def advance_all(c, m):
+        return sharding.over_devices(lambda p, cc, nn, d: advance_batch(p, cc, nn, static, d),
                                      mesh, flat, c, jnp.asarray(m), dyn)
 
     def marks_of(c):
-        return sharding.to_host(sharding.over_devices(_marks_batch, mesh, flat, c))[:n]
+        return sharding.to_host(sharding.over_devices(marks_batch, mesh, flat, c))[:n]
 
     # Compile once (n_steps is a traced argument): time it on a zero-length advance.
     t0 = time.perf_counter()
-    carry = sharding.over_devices(lambda p, k, d: _start_batch(p, k, static, d), mesh, flat,
+    carry = sharding.over_devices(lambda p, k, d: start_batch(p, k, static, d), mesh, flat,
                                   keys, dyn)
-    carry = advance(carry, 0)
+    carry = advance_all(carry, 0)
     marks_of(carry)
     compile_s = time.perf_counter() - t0
     marks, k0, done = [], None, 0
@@ -404,7 +372,7 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
         k0 = saved.get("k0")
 
     def save():
-        arrays = _ckpt.tree_arrays(_host_rows(carry, n))
+        arrays = _ckpt.tree_arrays(host_rows(carry, n))
         arrays["e0"] = e0
         if marks:
             arrays["marks"] = np.stack(marks, axis=1)
@@ -413,7 +381,7 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
         if sharding.is_main_process():
             _ckpt.save(ck, arrays, settings, done=done, n_marks=len(marks))
 
-    bar = _Progress(total, label, show)
+    bar = Progress(total, label, show)
     if done:
         bar.update(done)
     t0 = time.perf_counter()
@@ -424,11 +392,11 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
             end += seg
             while done < end:  # pieces counted from the segment's start (as on a resume)
                 m = min(piece, end - done)
-                carry = advance(carry, m)
+                carry = advance_all(carry, m)
                 jax.block_until_ready(carry.e_prev)
                 done += m
                 bar.update(m)
-                _raise_if_bad(_check_head(carry, n), A, R, params, run, partial=True)
+                raise_if_bad(check_head(carry, n), A, R, params, run, partial=True)
                 if ck is not None:
                     save()
             if len(marks) == s:  # the marks are a function of the state at the boundary
@@ -438,14 +406,14 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     finally:
         bar.close()
     wall_s = time.perf_counter() - t0
-    carry = _host_rows(carry, n)
-    raw = _outputs(None, carry, e0, np.stack(marks, axis=1), k0)
+    carry = host_rows(carry, n)
+    raw = outputs(None, carry, e0, np.stack(marks, axis=1), k0)
     raw = {k: np.asarray(v).reshape((A, R) + np.shape(v)[1:]) for k, v in raw.items()}
-    _raise_if_bad(carry, A, R, params, run, partial=False)
+    raise_if_bad(carry, A, R, params, run, partial=False)
     return raw, wall_s, compile_s
 
 
-def _raise_if_bad(carry: _Carry, A, R, params, run: RunSpec, partial: bool):
+def raise_if_bad(carry: Carry, A, R, params, run: RunSpec, partial: bool):
     bad = np.asarray(carry.bad).reshape(A, R)
     stalled = np.asarray(carry.st.stalled).reshape(A, R)
     if bad.any() or stalled.any():
@@ -462,14 +430,14 @@ def _raise_if_bad(carry: _Carry, A, R, params, run: RunSpec, partial: bool):
             f"{stickslip.MAX_ITER_PER_STEP} events per step. Use a smaller --dt, or a larger --v-catch / --theta-catch.")
 
 
-def _param_echo(params: Params, a: int | None = None) -> dict:
+def param_echo(params: Params, a: int | None = None) -> dict:
     g = lambda x: float(np.atleast_1d(np.asarray(x, dtype=float))[0 if a is None else a]) \
         if np.ndim(x) else float(x)
     return dict(N=params.N, phi=math.degrees(g(params.phi)), phi_s=math.degrees(g(params.phi_s)),
                 rho=g(params.rho), J=g(params.J))
 
 
-def _run_echo(run: RunSpec) -> dict:
+def run_echo(run: RunSpec) -> dict:
     return dict(dt=run.dt, t_transient=run.n_steps(run.t_transient) * run.dt,
                 t_average=run.n_steps(run.t_average) * run.dt, start=run.start, seed=run.seed,
                 replicas=run.replicas, method=run.method, model=run.model, v_catch=run.v_catch,
@@ -477,7 +445,7 @@ def _run_echo(run: RunSpec) -> dict:
                 omega0=run.omega0, batches=len(batch_lengths(run)), batching=run.batch_layout)
 
 
-def _stats(raw_a: dict, run: RunSpec) -> dict:
+def stats_of(raw_a: dict, run: RunSpec) -> dict:
     durations = np.array(batch_lengths(run), float) * run.dt
     return summarize(raw_a["marks"], durations)
 
@@ -493,11 +461,11 @@ def simulate(params: Params, run: RunSpec | None = None, *, progress: bool | Non
     run = run or RunSpec()
     if np.ndim(params.phi) != 0:
         raise ValueError("simulate takes one parameter set; use sweep for several angles")
-    _check_inputs(params, run)
+    check_inputs(params, run)
     raw, wall, comp = run_batch(params, run, progress=progress, devices=devices,
                                 checkpoint=checkpoint)
     raw0 = {k: v[0] for k, v in raw.items()}
-    return Result(params=_param_echo(params), run=_run_echo(run), stats=_stats(raw0, run),
+    return Result(params=param_echo(params), run=run_echo(run), stats=stats_of(raw0, run),
                   raw=raw0, wall_s=wall, compile_s=comp)
 
 
@@ -514,12 +482,12 @@ def sweep(params: Params, phis_deg, run: RunSpec | None = None, *, progress: boo
         raise ValueError("phi-range is empty: no angle to simulate")
     validate_finite("phi", phis, -90.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
     batched = Params(N=params.N, phi=np.radians(phis), phi_s=params.phi_s, rho=params.rho, J=params.J)
-    _check_inputs(batched, run)
+    check_inputs(batched, run)
     raw, wall, comp = run_batch(batched, run, progress=progress, label="sweep", devices=devices,
                                 checkpoint=checkpoint)
     results = []
     for a in range(phis.size):
         raw_a = {k: v[a] for k, v in raw.items()}
-        results.append(Result(params=_param_echo(batched, a), run=_run_echo(run),
-                              stats=_stats(raw_a, run), raw=raw_a, wall_s=wall, compile_s=comp))
+        results.append(Result(params=param_echo(batched, a), run=run_echo(run),
+                              stats=stats_of(raw_a, run), raw=raw_a, wall_s=wall, compile_s=comp))
     return results, wall, comp

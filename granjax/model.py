@@ -27,7 +27,7 @@ import numpy as np
 __all__ = [
     "chain_matrix", "weights", "alternating", "k_matvec", "kinetic_energy", "potential_energy",
     "energy", "dissipation_rate", "force", "averaged_force", "trap_bounds", "lambda_max",
-    "displacement", "hop_drop",
+    "displacement", "hop_drop", "revcumsum",
 ]
 
 
@@ -49,14 +49,14 @@ def chain_matrix(N: int, J) -> jax.Array:
     return (1.0 + sign * J) * depth
 
 
-def _revcumsum(x):
+def revcumsum(x):
     return jnp.flip(jnp.cumsum(jnp.flip(x, -1), -1), -1)
 
 
 def k_matvec(v: jax.Array, J) -> jax.Array:
     """K v in O(N): L^T L v + J D L^T L D v (L = lower-triangular ones)."""
     D = alternating(v.shape[-1], v.dtype)
-    return _revcumsum(jnp.cumsum(v, -1)) + J * D * _revcumsum(jnp.cumsum(D * v, -1))
+    return revcumsum(jnp.cumsum(v, -1)) + J * D * revcumsum(jnp.cumsum(D * v, -1))
 
 
 def kinetic_energy(omega: jax.Array, J) -> jax.Array:

@@ -20,7 +20,16 @@ import jax
 import numpy as np
 
 __all__ = ["Params", "RunSpec", "REFERENCE", "validate_finite", "dt_stability_limit",
-           "imex_stability_limit"]
+           "imex_stability_limit", "V_CATCH", "THETA_CATCH"]
+
+V_CATCH = 1e-3
+"""Default catch velocity (rad per time unit) of the event-located integrators: a layer
+reaching its trap point with |theta'| <= V_CATCH comes to rest there."""
+
+THETA_CATCH = 1e-3
+"""Default catch excursion (rad, 0.07 % of a cell at phi_s = 40 deg): a layer reaching its trap
+point that the force beyond the kink turns back within theta'^2 / (2 |theta''|) <= THETA_CATCH
+comes to rest there."""
 
 
 def _concrete(x) -> bool:
@@ -203,8 +212,8 @@ class RunSpec(eqx.Module):
     method: str = "stickslip"
     model: str = "trap"
     omega0: float = 1.0
-    v_catch: float = 1e-3
-    theta_catch: float = 1e-3
+    v_catch: float = V_CATCH
+    theta_catch: float = THETA_CATCH
     batches: int = 10
     chunk: int = 100
     batching: str = "auto"

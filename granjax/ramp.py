@@ -46,9 +46,11 @@ import numpy as np
 
 from . import checkpoint, model
 from .integrators import stickslip
-from .drivers import (SimulationError, _Carry, _Progress, _advance_chunk, _dtype,
-                      _raise_if_bad, _split_run, _start, _traced_run)
+from . import drivers
+from .drivers import (SimulationError, Carry, advance_chunk, default_dtype, raise_if_bad,
+                      split_run, traced_run)
 from .observables import flow_measures, summarize
+from .progress import Progress
 from .params import Params, RunSpec, validate_finite
 from .system import System, make_system
 
@@ -76,21 +78,21 @@ def chunk_angles(phi0, rate, chunk_time, j):
 # ------------------------------------------------------------------------ compiled pieces
 
 @eqx.filter_jit
-def _start_one(params: Params, key, static, dyn) -> _Carry:
-    run = _traced_run(static, dyn)
-    sys = make_system(params, trap=run.model == "trap", dtype=_dtype())
-    return _start(sys, key, run, "lax")
+def _start_one(params: Params, key, static, dyn) -> Carry:
+    run = traced_run(static, dyn)
+    sys = make_system(params, trap=run.model == "trap", dtype=default_dtype())
+    return drivers.start(sys, key, run, "lax")
 
 
 @eqx.filter_jit
-def _windows(params: Params, carry: _Carry, j0, phi0, rate, n_chunks, static, dyn,
+def _windows(params: Params, carry: Carry, j0, phi0, rate, n_chunks, static, dyn,
              n_windows: int):
     """``n_windows`` windows (a ``lax.scan``) of ``n_chunks`` chunks each (traced: no
     recompilation for other lengths). Returns the carry, the next chunk index and one record
     per window."""
-    run = _traced_run(static, dyn)
-    sys0 = make_system(params, trap=run.model == "trap", dtype=_dtype())
-    dtype = _dtype()
+    run = traced_run(static, dyn)
+    sys0 = make_system(params, trap=run.model == "trap", dtype=default_dtype())
+    dtype = default_dtype()
     T_c = run.chunk * run.dt
 
     def chunk(_, acc):
@@ -98,9 +100,9 @@ def _windows(params: Params, carry: _Carry, j0, phi0, rate, n_chunks, static, dy
         phi = chunk_angles(phi0, rate, T_c, j.astype(dtype))
         sys = with_angle(sys0, phi)
         st = stickslip.settle(sys, c.st, "lax") if run.method == "stickslip" else c.st
-        c = _Carry(st=st, e_prev=sys.energy(st.theta, st.omega, st.k), max_rise=c.max_rise,
+        c = Carry(st=st, e_prev=sys.energy(st.theta, st.omega, st.k), max_rise=c.max_rise,
                    bad=c.bad)
-        c = _advance_chunk(sys, c, run.chunk, run, "lax")
+        c = advance_chunk(sys, c, run.chunk, run, "lax")
         return (c, j + 1, s_phi + phi, s_held + c.st.held.astype(dtype),
                 s_ke + model.kinetic_energy(c.st.omega, sys.J))
 
@@ -125,7 +127,7 @@ def _windows(params: Params, carry: _Carry, j0, phi0, rate, n_chunks, static, dy
 def _traced(params: Params) -> Params:
     """Float leaves as arrays: under ``filter_jit`` a Python float would be static (one
     compilation per angle)."""
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, _dtype()), params)
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, default_dtype()), params)
 
 
 def _key(run: RunSpec, replica: int):
@@ -138,36 +140,36 @@ def _chunks(run: RunSpec, duration: float, what: str) -> int:
     return int(round(duration / (run.chunk * run.dt)))
 
 
-def start(params: Params, run: RunSpec, replica: int = 0) -> _Carry:
+def start(params: Params, run: RunSpec, replica: int = 0) -> Carry:
     """Initial carry of replica ``replica`` (key ``fold_in(PRNGKey(seed), replica)``, the
     same as ``granjax.simulate``), ``run.start`` random or rest."""
     if np.ndim(params.phi) != 0:
         raise ValueError("ramp runs take one parameter set (scalar phi)")
-    static, dyn = _split_run(run)
+    static, dyn = split_run(run)
     return _start_one(_traced(params), _key(run, replica), static, dyn)
 
 
-def advance_windows(params: Params, run: RunSpec, carry: _Carry, *, n_windows: int,
+def advance_windows(params: Params, run: RunSpec, carry: Carry, *, n_windows: int,
                     window_chunks: int, phi0=None, rate: float = 0.0, j0: int = 0,
-                    bar: _Progress | None = None, on_window=None):
+                    bar: Progress | None = None, on_window=None):
     """Advance ``carry`` by ``n_windows`` windows of ``window_chunks`` chunks (of
     ``run.chunk`` grid steps) with the angle schedule phi_j = phi0 + rate (j + 1/2) T_c
     (radians; rate in rad per time unit; phi0 defaults to ``params.phi``; chunk indices start
     at ``j0``). One compiled call per window (progress, blow-up checks, checkpoints between
     windows). Returns (carry, next chunk index, records: numpy arrays with a leading window
     axis). ``on_window(carry, j, records_so_far)`` is called after each window."""
-    static, dyn = _split_run(run)
+    static, dyn = split_run(run)
     phi0 = float(params.phi) if phi0 is None else float(phi0)
     dt = jnp.asarray
     recs = []
     j = int(j0)
     tp = _traced(params)
     for _ in range(int(n_windows)):
-        carry, jj, r = _windows(tp, carry, dt(j), dt(phi0, _dtype()), dt(rate, _dtype()),
+        carry, jj, r = _windows(tp, carry, dt(j), dt(phi0, default_dtype()), dt(rate, default_dtype()),
                                 dt(int(window_chunks)), static, dyn, 1)
         jax.block_until_ready(carry.e_prev)
         j = int(jj)
-        _raise_if_bad(carry, 1, 1, params.replace(phi=np.float64(float(r["phi"][0]))), run,
+        raise_if_bad(carry, 1, 1, params.replace(phi=np.float64(float(r["phi"][0]))), run,
                       partial=True)
         recs.append({k: np.asarray(v)[0] for k, v in r.items()})
         if bar is not None:
@@ -183,8 +185,8 @@ def _stack(recs, N):
     return {k: np.stack([r[k] for r in recs]) for k in recs[0]}
 
 
-def steady(params: Params, run: RunSpec, replica: int = 0, bar: _Progress | None = None,
-           carry: _Carry | None = None):
+def steady(params: Params, run: RunSpec, replica: int = 0, bar: Progress | None = None,
+           carry: Carry | None = None):
     """One replica at the fixed angle ``params.phi``: ``run.t_transient`` then
     ``run.batches`` batches covering ``run.t_average`` (both rounded to whole chunks).
     Returns (marks (B + 1, N) at the batch boundaries, batch durations (B,), the final window
@@ -207,7 +209,7 @@ def steady(params: Params, run: RunSpec, replica: int = 0, bar: _Progress | None
     return marks, durations, recs, carry
 
 
-def steady_point(params: Params, run: RunSpec, bar: _Progress | None = None,
+def steady_point(params: Params, run: RunSpec, bar: Progress | None = None,
                  carries: list | None = None) -> dict:
     """``run.replicas`` replicas at a fixed angle, one after the other; statistics as
     ``granjax.simulate`` (``observables.summarize``: replica-mean profile, flow measures with
@@ -282,7 +284,7 @@ def ramp(params: Params, run: RunSpec, *, phi_from_deg: float, phi_to_deg: float
                     run=dict(dt=run.dt, start=run.start, seed=run.seed, method=run.method,
                              model=run.model, chunk=run.chunk, v_catch=run.v_catch,
                              theta_catch=run.theta_catch, omega0=run.omega0))
-    bar = _Progress((n_prep + n_win * w_chunks) * run.chunk, label, progress)
+    bar = Progress((n_prep + n_win * w_chunks) * run.chunk, label, progress)
     t_start = time.perf_counter()
     ck = Path(checkpoint) if checkpoint is not None else None
     try:

@@ -20,7 +20,7 @@ def rep(tag, raw):
 raw, w, c = orig.run_full_batch(p, run, progress=False); rep("orig vmapped", raw)
 raw, w, c = full.run_full_batch(p, run, progress=False); rep("new single", raw)
 # new, vmapped batch of one
-flat = drivers._batch_params(p, 1, 1); static, dyn = drivers._split_run(run)
+flat = drivers.batch_params(p, 1, 1); static, dyn = drivers.split_run(run)
 cc = full._start_batch(flat, jax.random.PRNGKey(0)[None], static, dyn)
 cc = full._advance_batch(flat, cc, jnp.asarray(run.n_steps(50.0)), static, dyn, None)
 raw = full._outputs(cc, jnp.zeros((1, 2, N)), cc.st.k); raw = {k: np.asarray(v) for k, v in raw.items()}; rep("new vmapped", raw)

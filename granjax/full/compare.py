@@ -34,6 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..provenance import jsonable, provenance
+
 __all__ = ["compare", "plan", "figure_data", "one_grain_table", "compare_piles", "staircase",
            "pile_numbers", "renumber", "phi_d_bracket", "half_depth_angle", "half_depth_with_error", "main"]
 
@@ -188,10 +190,10 @@ def compare(quick: bool = True, out: str | Path = "compare_full_out", *, phi_s_d
                 command=cmd, method="stickslip (Eq. (7)) / event-driven (full)",
                 precision="float64", dt=spec["dt"], seed=seed, phi_s_deg=phi_s_deg, J=J,
                 numbers=nums, settings=dict(_jsonable_plan(spec)), wall_s=wall,
-                versions=R.versions(), git=R.git_revision())
+                **provenance())
     png = R.write_figure(out, "full_compare", arrays, R._pad(table), meta)
     summary = dict(command=cmd, phi_s_deg=phi_s_deg, J=J, seed=seed, wall_s=wall, **nums)
-    (out / "compare_full.json").write_text(json.dumps(R._jsonable(summary), indent=1))
+    (out / "compare_full.json").write_text(json.dumps(jsonable(summary), indent=1))
     say(f"wrote {png} and {out / 'compare_full.json'} ({wall:.0f} s)")
     return summary
 
@@ -214,7 +216,7 @@ def renumber(out: str | Path) -> dict:
     js = out / "compare_full.json"
     summary = json.loads(js.read_text()) if js.is_file() else {}
     summary["piles"] = meta["numbers"]["piles"]
-    js.write_text(json.dumps(R._jsonable(summary), indent=1))
+    js.write_text(json.dumps(jsonable(summary), indent=1))
     return summary
 
 

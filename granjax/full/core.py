@@ -57,7 +57,6 @@ import time
 from dataclasses import dataclass
 
 import equinox as eqx
-import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import jax.scipy.linalg as jsl
@@ -66,11 +65,13 @@ from jax import lax
 
 from .. import drivers, model
 from ..drivers import Result, SimulationError
+from ..progress import Progress
+from ..provenance import jsonable
 from ..params import Params, RunSpec
 from ..integrators.rk4 import rk4_step
-from ..integrators.stickslip import (MAX_ITER_PER_STEP, SLIP_MARGIN, THETA_CATCH, _argmin_mask,
-                        _crossing_candidates, _first_crossing, _horner, _horner_d, _pick,
-                        _quintic, _slip_time)
+from ..integrators.events import (MAX_ITER_PER_STEP, SLIP_MARGIN, argmin_mask, crossing_candidates, first_crossing, horner, horner_d, pick, quintic, slip_time)
+from ..params import THETA_CATCH, V_CATCH
+from ..integrators.loops import while_loop
 from ..system import System, make_system
 
 __all__ = [
@@ -116,7 +117,7 @@ def inertia(theta, J) -> jax.Array:
 
 def _depth_matvec(u) -> jax.Array:
     """alpha u = L^T L u in O(N) (a cumulative sum, then a reversed one)."""
-    return model._revcumsum(jnp.cumsum(u, -1))
+    return model.revcumsum(jnp.cumsum(u, -1))
 
 
 def cross_matvec(theta_rows, theta_cols, v, J) -> jax.Array:
@@ -217,7 +218,7 @@ def shock(theta_pre, omega_pre, e, held, J):
     p = cross_matvec(theta_post, theta_pre, omega_pre, J)
     omega_post = _masked_solve(inertia(theta_post, J), p, held)
     loss = kinetic_energy(theta_pre, omega_pre, J) - kinetic_energy(theta_post, omega_post, J)
-    dk = jnp.where(_pick(theta_pre, e) < 0, 1.0, -1.0) * e
+    dk = jnp.where(pick(theta_pre, e) < 0, 1.0, -1.0) * e
     return theta_post, omega_post, dk, loss
 
 
@@ -253,9 +254,9 @@ def release_by_impulse(theta_pre, omega_pre, theta_post, omega_post, held, J, ph
     def body(c):
         thp, omp, hl, dk, i = c
         v, fwd, _ = kicks(thp, omp, hl)
-        e = _argmin_mask(-v)
+        e = argmin_mask(-v)
         m = e > 0
-        go_fwd = _pick(fwd.astype(dtype), e) > 0.5
+        go_fwd = pick(fwd.astype(dtype), e) > 0.5
         thp = jnp.where(m, jnp.where(go_fwd, phi_s, -phi_s), thp)
         dk = dk + e * jnp.where(go_fwd, 1.0, 0.0)
         hl = hl & ~m
@@ -426,7 +427,7 @@ def _violation(sys: System, s: FullState):
 def _hold(sys: System, s: FullState, e) -> FullState:
     """Hold the layer of mask e (at its trap point, theta'_n = 0 already) at -phi_s."""
     m = e > 0
-    up = _pick(s.theta, e) > 0
+    up = pick(s.theta, e) > 0
     return eqx.tree_at(lambda x: (x.theta, x.k, x.held, x.fresh), s,
                        (jnp.where(m, -sys.phi_s, s.theta), s.k - e * jnp.where(up, 1.0, 0.0),
                         s.held | m, s.fresh | m))
@@ -450,9 +451,9 @@ def _catch_cluster(sys: System, s: FullState, v_catch, loop_kind) -> FullState:
 
     def body(c):
         x, i = c
-        return _catch(sys, x, _argmin_mask(jnp.where(cluster(x), 0.0, 1.0))), i + 1
+        return _catch(sys, x, argmin_mask(jnp.where(cluster(x), 0.0, 1.0))), i + 1
 
-    s, _ = eqxi.while_loop(lambda c: jnp.any(cluster(c[0])) & (c[1] < sys.N), body,
+    s, _ = while_loop(lambda c: jnp.any(cluster(c[0])) & (c[1] < sys.N), body,
                            (s, jnp.array(0)), max_steps=sys.N, kind=loop_kind)
     return s
 
@@ -478,18 +479,18 @@ def _settle(sys: System, s: FullState, loop_kind) -> FullState:
         x, i = c
         v, fwd = _violation(sys, x)
         release = jnp.max(v) > SLIP_MARGIN
-        e = _argmin_mask(-v)
+        e = argmin_mask(-v)
         m = e > 0
-        to_plus = _pick(fwd.astype(x.theta.dtype), e) > 0.5
+        to_plus = pick(fwd.astype(x.theta.dtype), e) > 0.5
         rel = eqx.tree_at(lambda y: (y.theta, y.k, y.held, y.fresh, y.n_slips), x,
                           (jnp.where(m, jnp.where(to_plus, sys.phi_s, -sys.phi_s), x.theta),
                            x.k + e * jnp.where(to_plus, 1.0, 0.0), x.held & ~m, x.fresh & ~m,
                            x.n_slips + 1))
-        hold = _hold(sys, x, _argmin_mask(-_wrong_way(sys, x)))
+        hold = _hold(sys, x, argmin_mask(-_wrong_way(sys, x)))
         x = jax.tree_util.tree_map(lambda a, b: jnp.where(release, a, b), rel, hold)
         return _evaluate(sys, x), i + 1
 
-    s, _ = eqxi.while_loop(cond, body, (_evaluate(sys, s), jnp.array(0)),
+    s, _ = while_loop(cond, body, (_evaluate(sys, s), jnp.array(0)),
                            max_steps=2 * sys.N, kind=loop_kind)
     return s
 
@@ -515,9 +516,9 @@ def _iterate(sys: System, st: FullState, dt, v_catch, theta_catch, loop_kind,
     th1, om1 = rk4_step(f, (st.theta, st.omega), (st.omega, st.acc), h)
     a1 = acceleration(th1, om1, held, sys.phi, sys.J)
     ro1, rn1 = reactions(th1, om1, a1, held, sys.phi, sys.phi_s, sys.J)
-    c = _quintic(st.theta, st.omega, st.acc, th1, om1, a1, h)
+    c = quintic(st.theta, st.omega, st.acc, th1, om1, a1, h)
     elig = held & ~st.fresh
-    maybe_cross, _, _, _ = _crossing_candidates(c, sys.phi_s, ~held)
+    maybe_cross, _, _, _ = crossing_candidates(c, sys.phi_s, ~held)
     maybe_slip = jnp.any(elig & ((rn1 > sys.upper) | (ro1 < sys.lower)))
     d_e = jnp.abs(_E(sys, th1, om1, st.k) - _E(sys, st.theta, st.omega, st.k))
     reject = (d_e > energy_tol) & (h > dt / 64)
@@ -539,8 +540,8 @@ def _iterate(sys: System, st: FullState, dt, v_catch, theta_catch, loop_kind,
 
     def event(crossing_found):
         tau_c, e_c = crossing_found
-        t_up, e_up, _ = _slip_time(st.r_new, rn1, -_BIG, sys.upper, elig)
-        t_lo, e_lo, _ = _slip_time(st.r_old, ro1, sys.lower, _BIG, elig)
+        t_up, e_up, _ = slip_time(st.r_new, rn1, -_BIG, sys.upper, elig)
+        t_lo, e_lo, _ = slip_time(st.r_old, ro1, sys.lower, _BIG, elig)
         crossing = tau_c <= jnp.minimum(t_up, t_lo)
         tau = jnp.clip(jnp.minimum(tau_c, jnp.minimum(t_up, t_lo)), 0.0, 1.0)
         # The event time comes from the interpolant; the state there from an RK4 step of
@@ -549,9 +550,9 @@ def _iterate(sys: System, st: FullState, dt, v_catch, theta_catch, loop_kind,
         # layer on its trap point (a Taylor step of length ds ~ the interpolant's O(h^6) error).
         th_r, om_r = rk4_step(f, (st.theta, st.omega), (st.omega, st.acc), tau * h)
         a_r = acceleration(th_r, om_r, held, sys.phi, sys.J)
-        b = jnp.where(_pick(_horner(c, tau), e_c) > 0, sys.phi_s, -sys.phi_s)
-        w_l = _pick(om_r, e_c)
-        ds = -(_pick(th_r, e_c) - b) / jnp.where(w_l != 0, w_l, 1.0)
+        b = jnp.where(pick(horner(c, tau), e_c) > 0, sys.phi_s, -sys.phi_s)
+        w_l = pick(om_r, e_c)
+        ds = -(pick(th_r, e_c) - b) / jnp.where(w_l != 0, w_l, 1.0)
         ds = jnp.where(crossing, jnp.clip(ds, -0.01 * h, 0.01 * h), 0.0)
         th_e = jnp.where(held, st.theta, th_r + ds * om_r + 0.5 * ds * ds * a_r)
         om_e = jnp.where(held, 0.0, om_r + ds * a_r)
@@ -573,9 +574,9 @@ def _iterate(sys: System, st: FullState, dt, v_catch, theta_catch, loop_kind,
                              x.n_shocks + 1, x.n_slips + n_rel))
             # where does the layer go now? out of its new cell (rebound: the limit of the
             # instantaneous shock sequence is rest), too slow, or turned back within theta_catch
-            w = _pick(omp, e)
-            a = _pick(acceleration(thp, omp, held2, sys.phi, sys.J), e)
-            out = w * _pick(thp, e) > 0
+            w = pick(omp, e)
+            a = pick(acceleration(thp, omp, held2, sys.phi, sys.J), e)
+            out = w * pick(thp, e) > 0
             small = (a * w < 0) & (w * w <= 2.0 * theta_catch * jnp.abs(a))
             caught = out | (jnp.abs(w) <= v_catch) | small
             return lax.cond(caught, lambda y: _catch_cluster(sys, _catch(sys, y, e), v_catch,
@@ -598,7 +599,7 @@ def _iterate(sys: System, st: FullState, dt, v_catch, theta_catch, loop_kind,
     def maybe_event(_):
         # a sample outside the cell or a force outside its bounds at the end of the step
         # implies an event in (0, 1]; the guard only protects against a degenerate bracket
-        tau_c, e_c, _ = _first_crossing(c, sys.phi_s, ~held)
+        tau_c, e_c, _ = first_crossing(c, sys.phi_s, ~held)
         found = jnp.isfinite(tau_c) | maybe_slip
         return lax.cond(found, event, lambda _: no_event(None), (tau_c, e_c))
 
@@ -651,7 +652,7 @@ ENERGY_TOL = 1e-12
 ``energy_scale(N)``."""
 
 
-def advance(sys: System, st: FullState, n_steps, dt, v_catch=1e-3, loop_kind: str = "lax", *,
+def advance(sys: System, st: FullState, n_steps, dt, v_catch=V_CATCH, loop_kind: str = "lax", *,
             theta_catch=THETA_CATCH, energy_tol=None) -> FullState:
     """Advance by ``n_steps`` grid steps of ``dt``, shocks, catches and slips inside; a run
     needing more than ``MAX_ITER_PER_STEP`` sub-steps per grid step is stopped and flagged."""
@@ -659,7 +660,7 @@ def advance(sys: System, st: FullState, n_steps, dt, v_catch=1e-3, loop_kind: st
     target = st.step + n_steps
     cap = st.n_iter + n_steps * MAX_ITER_PER_STEP
     max_steps = n_steps * MAX_ITER_PER_STEP if isinstance(n_steps, int) else None
-    st = eqxi.while_loop(lambda s: (s.step < target) & (s.n_iter < cap),
+    st = while_loop(lambda s: (s.step < target) & (s.n_iter < cap),
                          lambda s: _iterate(sys, s, dt, v_catch, theta_catch, loop_kind, tol),
                          st, max_steps=max_steps, kind=loop_kind)
     return eqx.tree_at(lambda s: s.stalled, st, st.stalled + (st.step < target).astype(jnp.int32))
@@ -729,23 +730,23 @@ def run_full(params: Params, key, run: RunSpec, energy_tol=None) -> dict:
 
 @eqx.filter_jit
 def _start_batch(params, keys, static, dyn):
-    run = drivers._traced_run(static, dyn)
+    run = drivers.traced_run(static, dyn)
     one = lambda p, key: _start(make_system(p, dtype=jnp.result_type(float)), key, run)
-    return jax.vmap(one, in_axes=(drivers._axes(params), 0))(params, keys)
+    return jax.vmap(one, in_axes=(drivers.batch_axes(params), 0))(params, keys)
 
 
 @eqx.filter_jit
 def _advance_batch(params, carry, n_steps, static, dyn, energy_tol):
-    run = drivers._traced_run(static, dyn)
+    run = drivers.traced_run(static, dyn)
     one = lambda p, c: _advance(make_system(p, dtype=jnp.result_type(float)), c, n_steps, run,
                                 energy_tol)
-    return jax.vmap(one, in_axes=(drivers._axes(params), 0))(params, carry)
+    return jax.vmap(one, in_axes=(drivers.batch_axes(params), 0))(params, carry)
 
 
 @eqx.filter_jit
 def _marks_batch(params, carry):
     return jax.vmap(lambda p, c: model.displacement(c.st.theta, c.st.k, p.phi_s),
-                    in_axes=(drivers._axes(params), 0))(params, carry)
+                    in_axes=(drivers.batch_axes(params), 0))(params, carry)
 
 
 def dt_limit_full(params: Params) -> float:
@@ -782,7 +783,7 @@ def run_full_batch(params: Params, run: RunSpec, *, progress: bool | None = None
     _check(params, run)
     A = int(np.size(np.asarray(params.phi)))
     R = run.replicas
-    flat = drivers._batch_params(params, A, R)
+    flat = drivers.batch_params(params, A, R)
     # phi always batched: A angles x R replicas and A' x R' with A R = A' R' share one program
     flat = eqx.tree_at(lambda q: q.phi, flat, jnp.broadcast_to(jnp.asarray(flat.phi), (A * R,)))
     base = jax.random.PRNGKey(run.seed)
@@ -792,7 +793,7 @@ def run_full_batch(params: Params, run: RunSpec, *, progress: bool | None = None
     total = n_tr + sum(lengths)
     import sys as _sys
     show = progress if progress is not None else (_sys.stderr.isatty() and total * A * R > 2e5)
-    static, dyn = drivers._split_run(run)
+    static, dyn = drivers.split_run(run)
 
     t0 = time.perf_counter()
     if A * R == 1:
@@ -813,7 +814,7 @@ def run_full_batch(params: Params, run: RunSpec, *, progress: bool | None = None
     jax.block_until_ready(marks_b(carry))
     compile_s = time.perf_counter() - t0
 
-    bar = drivers._Progress(total, label, show)
+    bar = Progress(total, label, show)
     t0 = time.perf_counter()
     piece = max(run.chunk * 10, 1)
 
@@ -858,7 +859,7 @@ def _raise_if_bad(carry: _Carry, params: Params, run: RunSpec):
 
 @eqx.filter_jit
 def _start_one(params: Params, key, static, dyn) -> _Carry:
-    run = drivers._traced_run(static, dyn)
+    run = drivers.traced_run(static, dyn)
     return _start(make_system(params, dtype=jnp.result_type(float)), key, run)
 
 
@@ -866,7 +867,7 @@ def _start_one(params: Params, key, static, dyn) -> _Carry:
 def _fresh_one(params: Params, key, static, dyn) -> _Carry:
     """The start of ``_start_one`` before settling: ``_rebase_one`` settles it (one compiled
     settle instead of two)."""
-    run = drivers._traced_run(static, dyn)
+    run = drivers.traced_run(static, dyn)
     sys = make_system(params, dtype=jnp.result_type(float))
     st = _unsettled(sys, *initial_arrays(sys, key, run))
     z = jnp.zeros((), st.t.dtype)
@@ -875,7 +876,7 @@ def _fresh_one(params: Params, key, static, dyn) -> _Carry:
 
 @eqx.filter_jit
 def _advance_one(params: Params, carry: _Carry, n_steps, static, dyn, energy_tol) -> _Carry:
-    run = drivers._traced_run(static, dyn)
+    run = drivers.traced_run(static, dyn)
     return _advance(make_system(params, dtype=jnp.result_type(float)), carry, n_steps, run,
                     energy_tol)
 
@@ -924,7 +925,7 @@ def steady_point_full(params: Params, run: RunSpec, *, carries: list | None = No
     _check(params, run)
     if carries is not None and len(carries) != run.replicas:
         raise ValueError(f"carries has {len(carries)} states for run.replicas = {run.replicas}")
-    static, dyn = drivers._split_run(run)
+    static, dyn = drivers.split_run(run)
     tp = _traced(params)
     scale = energy_scale(params.N)
     piece = max(run.chunk * 10, 1)
@@ -989,19 +990,19 @@ class FullResult(Result):
         N = self.params["N"]
         out.update(
             shocks=int(np.sum(raw["n_hops"])),
-            shock_dissipated=drivers._json(np.sum(raw["dissipated"])),
-            catch_dissipated=drivers._json(np.sum(raw["catch_dissipated"])),
-            min_shock_loss=drivers._json(np.min(raw["min_event_loss"])),
-            max_energy_drift_between_shocks=drivers._json(np.max(raw["max_drift"]) / energy_scale(N)),
+            shock_dissipated=jsonable(np.sum(raw["dissipated"])),
+            catch_dissipated=jsonable(np.sum(raw["catch_dissipated"])),
+            min_shock_loss=jsonable(np.min(raw["min_event_loss"])),
+            max_energy_drift_between_shocks=jsonable(np.max(raw["max_drift"]) / energy_scale(N)),
             rejected_steps=int(np.sum(raw["n_rejected"])),
             energy_scale=energy_scale(N))
         return out
 
 
 def _result(params_echo, run, raw_a, wall, comp) -> FullResult:
-    run_echo = drivers._run_echo(run)
+    run_echo = drivers.run_echo(run)
     run_echo.update(model="full", method="event-driven")
-    return FullResult(params=params_echo, run=run_echo, stats=drivers._stats(raw_a, run),
+    return FullResult(params=params_echo, run=run_echo, stats=drivers.stats_of(raw_a, run),
                       raw=raw_a, wall_s=wall, compile_s=comp)
 
 
@@ -1017,7 +1018,7 @@ def simulate_full(params: Params, run: RunSpec | None = None, *,
     if np.ndim(params.phi) != 0:
         raise ValueError("simulate_full takes one parameter set; use sweep_full for several angles")
     raw, wall, comp = run_full_batch(params, run, progress=progress, energy_tol=energy_tol)
-    return _result(drivers._param_echo(params), run, {k: v[0] for k, v in raw.items()}, wall, comp)
+    return _result(drivers.param_echo(params), run, {k: v[0] for k, v in raw.items()}, wall, comp)
 
 
 def sweep_full(params: Params, phis_deg, run: RunSpec | None = None, *,
@@ -1030,7 +1031,7 @@ def sweep_full(params: Params, phis_deg, run: RunSpec | None = None, *,
                      J=params.J)
     raw, wall, comp = run_full_batch(batched, run, progress=progress, label="sweep_full",
                                      energy_tol=energy_tol)
-    return [_result(drivers._param_echo(batched, a), run, {k: v[a] for k, v in raw.items()},
+    return [_result(drivers.param_echo(batched, a), run, {k: v[a] for k, v in raw.items()},
                     wall, comp) for a in range(phis.size)], wall, comp
 
 

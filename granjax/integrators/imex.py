@@ -4,11 +4,11 @@ Why: the explicit RK4 step of ``granjax.naive`` is limited by the friction, not 
 gravity/trap dynamics: the friction Jacobian -K^-1 W diag(2 rho |theta'|) has eigenvalues up to
 2 rho |theta'| lambda_max(K^-1 W) ~ 2.7 rho |theta'| N, so dt < ~1.2 / (rho N) (measured in
 ``docs/benchmarks/scaling.md``). This module removes that limit and keeps everything else of the
-naive scheme (fixed step, trap handling by re-indexing with ``naive._wrap`` after each step).
+naive scheme (fixed step, trap handling by re-indexing with ``naive.wrap`` after each step).
 
 **Scheme (Strang splitting).** One step of length h is
 
-    G_{h/2}  o  F_h  o  G_{h/2},      then re-index theta (``naive._wrap``),
+    G_{h/2}  o  F_h  o  G_{h/2},      then re-index theta (``naive.wrap``),
 
 * G_tau, the conservative part theta' = omega, K omega' = W sin(theta - phi) (for the averaged
   model, W times its constant force): one drift-kick-drift Stormer-Verlet step (symplectic,
@@ -88,7 +88,7 @@ import jax.numpy as jnp
 from jax import lax
 
 from .. import model
-from .naive import _wrap, fixed_steps
+from .naive import wrap, fixed_steps
 from ..system import PileState, System, chain_solve_tridiagonal, spd_inverse
 
 __all__ = ["advance", "step", "friction_substep", "verlet_substep", "shifted_solve",
@@ -188,11 +188,11 @@ def step(sys: System, theta, omega, dt):
 
 def advance(sys: System, st: PileState, n_steps: int, dt) -> PileState:
     """``n_steps`` steps of length ``dt`` (time units), re-indexing theta after each step with
-    ``naive._wrap`` (the trap handling of ``granjax.naive``), the dissipated energy accumulated in
+    ``naive.wrap`` (the trap handling of ``granjax.naive``), the dissipated energy accumulated in
     ``st.dissipated``. Same signature and state fields as ``naive.advance``."""
     def one_step(theta, omega, k, dissipated):
         theta, omega, diss = step(sys, theta, omega, dt)
-        theta, k = _wrap(theta, k, sys.phi_s)
+        theta, k = wrap(theta, k, sys.phi_s)
         return theta, omega, k, dissipated + diss
 
     return fixed_steps(st, n_steps, dt, one_step)

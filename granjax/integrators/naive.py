@@ -20,21 +20,21 @@ from .. import model
 from .rk4 import ClassicalRK4
 from ..system import PileState, System
 
-__all__ = ["advance", "step", "fixed_steps"]
+__all__ = ["advance", "step", "fixed_steps", "wrap", "vector_field"]
 
 _SOLVER = ClassicalRK4()
 
 
-def _vector_field(t, y, sys: System):
+def vector_field(t, y, sys: System):
     theta, omega, _ = y
     acc = sys.Kinv @ (sys.W * sys.force(theta, omega))
     return omega, acc, model.dissipation_rate(omega, sys.rho)
 
 
-_TERM = diffrax.ODETerm(_vector_field)
+_TERM = diffrax.ODETerm(vector_field)
 
 
-def _wrap(theta, k, phi_s):
+def wrap(theta, k, phi_s):
     """Re-index theta into [-phi_s, phi_s): theta = wrapped - 2 phi_s * hops."""
     hops = jnp.floor((phi_s - theta) / (2 * phi_s))  # > 0 when theta went below -phi_s
     return theta + 2 * phi_s * hops, k + hops
@@ -48,7 +48,7 @@ def step(sys: System, theta, omega, k, dissipated, dt, solver=_SOLVER):
     y1, _, _, _, _ = solver.step(_TERM, 0.0, dt, (theta, omega, dissipated), sys, None,
                                  made_jump=False)
     theta, omega, D = y1
-    theta, k = _wrap(theta, k, sys.phi_s)
+    theta, k = wrap(theta, k, sys.phi_s)
     return theta, omega, k, D
 
 

@@ -39,46 +39,36 @@ A pile at rest below phi_s therefore stays exactly at rest (P = 0, theta'' = 0 e
 from __future__ import annotations
 
 import equinox as eqx
-import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 from jax import lax
 
 from .. import model
 from .rk4 import rk4_step
+from ..params import THETA_CATCH, V_CATCH
 from ..system import PileState, System, constrained_inverse
+from .events import (MAX_ITER_PER_STEP, SLIP_MARGIN, argmin_mask, crossing_candidates,
+                     first_crossing, horner, horner_d, on_kink_cluster, pick, quintic, safe_positive,
+                     slip_time, wrong_way)
+from .loops import while_if_needed, while_loop
 
-__all__ = ["init_state", "advance", "refresh", "settle", "SLIP_MARGIN", "MAX_ITER_PER_STEP"]
+__all__ = ["init_state", "advance", "refresh", "settle", "iterate", "acceleration", "reaction",
+           "violation", "SLIP_MARGIN", "MAX_ITER_PER_STEP", "THETA_CATCH", "V_CATCH"]
 
-SLIP_MARGIN = 1e-12
-"""A held layer is released by the complementarity check when its force is outside the trap
-bounds by more than this (per unit weight): rounding alone never releases it."""
 
-GRAZE_TOL = 1e-9
-"""Largest excursion (rad) beyond a trap point that, when the layer is back inside by the end
-of the step, is ignored (energy error below W_n * 1.2e-9 per occurrence)."""
 
-THETA_CATCH = 1e-3
-"""Default excursion (rad) below which an oscillation about a trap counts as vanished."""
 
-MAX_ITER_PER_STEP = 64
-"""Sub-steps (events + 1) allowed per grid step, on average over one call of ``advance`` (a
-chunk): an event beyond that budget stops the run and flags it as stalled (reported, never
-silently skipped)."""
 
-_N_SAMPLES = 8
-_N_BISECT = 3
-_N_NEWTON = 3
 
 
 # ---------------------------------------------------------------- right-hand side
 
-def _acc(sys: System, P, theta, omega):
+def acceleration(sys: System, P, theta, omega):
     """theta'' with the held layers at rest: P W g (P zero on held rows/columns)."""
     return P @ (sys.W * sys.force(theta, omega))
 
 
-def _reaction(sys: System, acc, held):
+def reaction(sys: System, acc, held):
     """Force per unit weight that the chain asks of each held layer: (K theta'')_n / W_n."""
     # dense K @ acc: on CPU one small matvec is much cheaper than the four cumulative sums of
     # the O(N) product (XLA lowers cumsum to a slow reduce-window)
@@ -87,140 +77,33 @@ def _reaction(sys: System, acc, held):
 
 # ---------------------------------------------------------------- interpolants
 
-def _quintic(th0, om0, a0, th1, om1, a1, h):
-    """Coefficients c[0..5] (in tau = s/h in [0, 1]) of the quintic Hermite interpolant."""
-    w0, w1 = h * om0, h * om1
-    q0, q1 = h * h * a0, h * h * a1
-    d = th1 - th0
-    c3 = 10 * d - 6 * w0 - 4 * w1 - 1.5 * q0 + 0.5 * q1
-    c4 = -15 * d + 8 * w0 + 7 * w1 + 1.5 * q0 - q1
-    c5 = 6 * d - 3 * w0 - 3 * w1 - 0.5 * q0 + 0.5 * q1
-    return jnp.stack([th0, w0, 0.5 * q0, c3, c4, c5])
 
 
-def _horner(c, tau):
-    p = c[5]
-    for j in range(4, -1, -1):
-        p = p * tau + c[j]
-    return p
 
 
-def _horner_d(c, tau):
-    p = 5 * c[5]
-    for j in range(4, 0, -1):
-        p = p * tau + j * c[j]
-    return p
 
 
-def _crossing_candidates(c, phi_s, free):
-    """Sample the interpolants at tau = j/m: which free layers leave [-phi_s, phi_s] in the
-    step, and a linear estimate of when. Returns (any, estimated tau per layer, bracket lo)."""
-    m = _N_SAMPLES
-    taus = jnp.arange(0, m + 1, dtype=c.dtype) / m
-    vals = _horner(c[:, None, :], taus[:, None])  # (m + 1, N); row 0 is theta0
-    # A grazing excursion (out by at most GRAZE_TOL and back inside by the end of the step) is
-    # no crossing: a layer resting on its trap point with a round-off velocity would otherwise
-    # be caught, released and caught again at one instant, each catch kicking its neighbours.
-    excursion = jnp.max(jnp.abs(vals[1:]), axis=0) - phi_s
-    grazing = (excursion <= GRAZE_TOL) & (jnp.abs(vals[-1]) <= phi_s)
-    out = (jnp.abs(vals[1:]) > phi_s) & (free & ~grazing)[None, :]
-    has = jnp.any(out, axis=0)
-    j = jnp.argmax(out, axis=0)  # first sample outside: tau in (j/m, (j+1)/m]
-    rows = jnp.arange(m + 1)[:, None]
-    v_in = jnp.sum(jnp.where(rows == j[None], vals, 0.0), 0)  # masks, not gathers: cheap
-    v_out = jnp.sum(jnp.where(rows == j[None] + 1, vals, 0.0), 0)  # under vmap on CPU
-    b = jnp.where(v_out > 0, phi_s, -phi_s)
-    frac = jnp.clip((b - v_in) / jnp.where(v_out != v_in, v_out - v_in, 1.0), 0.0, 1.0)
-    est = jnp.where(has, (j + frac) / m, jnp.inf)
-    return jnp.any(has), est, j.astype(c.dtype) / m, b
 
 
-def _first_crossing(c, phi_s, free):
-    """Earliest tau in (0, 1] where a free layer's interpolant leaves [-phi_s, phi_s].
-
-    Every candidate is refined on its own bracket (bisection, then Newton) before the
-    earliest is chosen: a layer sitting on its trap point after re-indexing can bounce back
-    out late in its first sample interval, so coarse estimates cannot order the events.
-    The event time's gradient comes from the implicit function theorem.
-    Returns (tau, layer, boundary) with tau = inf when no layer leaves."""
-    _, est, lo, b = _crossing_candidates(c, phi_s, free)
-    has = jnp.isfinite(est)
-    hi = lo + 1.0 / _N_SAMPLES
-    cs = lax.stop_gradient(c)
-    for _ in range(_N_BISECT):  # keep |p(lo)| <= phi_s < |p(hi)|
-        mid = 0.5 * (lo + hi)
-        o = jnp.abs(_horner(cs, mid)) > phi_s
-        hi = jnp.where(o, mid, hi)
-        lo = jnp.where(o, lo, mid)
-    tau = hi
-    bs = lax.stop_gradient(b)
-    for _ in range(_N_NEWTON):
-        d = _horner_d(cs, tau)
-        step = (_horner(cs, tau) - bs) / jnp.where(d != 0, d, 1.0)
-        tau = jnp.clip(tau - step, lo, hi)
-    tau = jnp.where(has, lax.stop_gradient(tau), jnp.inf)
-    e = _argmin_mask(tau)
-    tau_n = jnp.min(tau)
-    b_n = _pick(b, e)
-    # Gradient of the event time by the implicit function theorem, d tau = -d p / p': a
-    # Newton correction whose value is removed, so the located time itself is unchanged.
-    found = jnp.isfinite(tau_n)
-    t_safe = jnp.where(found, tau_n, 0.0)  # no inf inside the (discarded) branch: NaN-free grads
-    d = _horner_d(cs @ e, t_safe)
-    corr = -(_horner(c @ e, t_safe) - b_n) / jnp.where(d != 0, d, 1.0)
-    corr = jnp.where(found, corr, 0.0)
-    return tau_n + (corr - lax.stop_gradient(corr)), e, b_n
 
 
-def _slip_time(r0, r1, lower, upper, eligible):
-    """Earliest tau where a held layer's force leaves [lower, upper] (linear in tau); 0 for
-    an eligible layer whose force is already outside them at the start (by more than
-    ``SLIP_MARGIN``: a layer caught in the previous grid step, kept by the ``fresh`` rule)."""
-    def first(v0, v1):
-        crosses = (v0 < 0) & (v1 > 0)
-        t = jnp.where(crosses, v0 / jnp.where(crosses, v0 - v1, -1.0), 0.0)
-        return jnp.where(eligible & ((v1 > 0) | (v0 > SLIP_MARGIN)), t, jnp.inf)
-    t_up = first(r0 - upper, r1 - upper)
-    t_lo = first(lower - r0, lower - r1)
-    t = jnp.minimum(t_up, t_lo)
-    e = _argmin_mask(t)
-    return jnp.min(t), e, _pick(jnp.where(t_up <= t_lo, 1.0, 0.0), e) > 0.5
 
 
 # ---------------------------------------------------------------- held-set updates
 
-def _safe(x):
-    # Branches not taken under where/select still run: keep their divisions finite so that
-    # neither values nor gradients pick up NaN.
-    return jnp.where(x > 0, x, 1.0)
 
 
-def _argmin_mask(x):
-    """One-hot (float) mask of the first minimum of x. Layers are selected by masks rather
-    than by indexing: a batched index becomes a gather/scatter under vmap, slow on CPU."""
-    return (jnp.arange(x.shape[-1]) == jnp.argmin(x)).astype(jnp.result_type(float))
 
 
-def _pick(x, e):
-    """x_n for the layer of the one-hot mask e (inf/NaN elsewhere in x are ignored)."""
-    return jnp.sum(jnp.where(e > 0, x, 0.0))
 
 
-def _while_if_needed(cond, body, init, max_steps: int, loop_kind: str):
-    """``while_loop(cond, body, init)``, entered only when ``cond(init)`` holds.
-
-    Most events leave nothing to settle and no neighbour to catch, and on XLA:CPU a while loop
-    costs far more than this one test (measured: unguarded, the settle loop made a flowing
-    N = 50 run ~1.4x slower at 24 deg)."""
-    loop = lambda c: eqxi.while_loop(cond, body, c, max_steps=max_steps, kind=loop_kind)
-    return lax.cond(cond(init), loop, lambda c: c, init)
 
 
 def _catch_P(P, e):
     """Add layer n (mask e) to the held set: P <- P - P e_n e_n^T P / P_nn, row/column n
     zeroed."""
     col = P @ e
-    P = P - jnp.outer(col, col) / _safe(e @ col)
+    P = P - jnp.outer(col, col) / safe_positive(e @ col)
     keep = 1.0 - e
     return P * (keep[:, None] * keep[None, :])
 
@@ -231,7 +114,7 @@ def _release_P(P, K, e):
     Pb = P @ kn
     s = e @ kn - kn @ Pb
     u = Pb - e
-    return P + jnp.outer(u, u) / _safe(s)
+    return P + jnp.outer(u, u) / safe_positive(s)
 
 
 def _release(sys: System, st: PileState, e, to_plus):
@@ -245,7 +128,7 @@ def _release(sys: System, st: PileState, e, to_plus):
          st.k + e * jnp.where(to_plus, 1.0, 0.0), st.n_slips + 1))
 
 
-def _violation(sys: System, react, held):
+def violation(sys: System, react, held):
     v = jnp.maximum(react - sys.upper, sys.lower - react)
     return jnp.where(held, v, -jnp.inf)
 
@@ -254,7 +137,7 @@ def _hold_at_kink(sys: System, s: PileState, e) -> PileState:
     """Hold the free layer of mask e, resting on its trap point with zero velocity: canonical
     position -phi_s (one hop less if it rests on +phi_s), held, fresh, P updated."""
     m = e > 0
-    up = _pick(s.theta, e) > 0
+    up = pick(s.theta, e) > 0
     return eqx.tree_at(lambda x: (x.theta, x.k, x.held, x.fresh, x.P), s,
                        (jnp.where(m, -sys.phi_s, s.theta), s.k - e * jnp.where(up, 1.0, 0.0),
                         s.held | m, s.fresh | m, _catch_P(s.P, e)))
@@ -267,22 +150,21 @@ def _catch_cluster(sys: System, st: PileState, v_catch, loop_kind: str) -> PileS
     chain pushes out. Caught one at a time, neighbours on their kinks would kick each other
     back across them at a single instant without end."""
     def cluster(s):
-        on_kink = jnp.abs(jnp.abs(s.theta) - sys.phi_s) <= 1e-12
-        return ~s.held & on_kink & (jnp.abs(s.omega) <= v_catch)
+        return on_kink_cluster(sys.phi_s, s.held, s.theta, s.omega, v_catch)
 
     def body(carry):
         s, i = carry
-        e = _argmin_mask(jnp.where(cluster(s), 0.0, 1.0))
-        w = _pick(s.omega, e)
+        e = argmin_mask(jnp.where(cluster(s), 0.0, 1.0))
+        w = pick(s.omega, e)
         col = s.P @ e
-        pnn = _safe(e @ col)
+        pnn = safe_positive(e @ col)
         # inelastic projection onto theta'_n = 0 in the kinetic-energy metric, then hold
         s = eqx.tree_at(lambda x: (x.omega, x.dissipated, x.n_catches), s,
                         (jnp.where(e > 0, 0.0, s.omega - col * (w / pnn)),
                          s.dissipated + 0.5 * w * w / pnn, s.n_catches + 1))
         return _hold_at_kink(sys, s, e), i + 1
 
-    return _while_if_needed(lambda c: jnp.any(cluster(c[0])) & (c[1] < sys.N), body,
+    return while_if_needed(lambda c: jnp.any(cluster(c[0])) & (c[1] < sys.N), body,
                             (st, jnp.array(0)), sys.N, loop_kind)[0]
 
 
@@ -290,10 +172,7 @@ def _wrong_way(sys: System, s: PileState):
     """How hard a free layer resting on its trap point with zero velocity is pushed back
     across the kink (theta''_n pointing out of its cell); -inf where that is not the case.
     Such a layer, released together with its neighbours, must be held again."""
-    at_kink = ~s.held & (s.omega == 0.0) & (jnp.abs(s.theta) == sys.phi_s)
-    out = jnp.where(s.theta > 0, s.acc, -s.acc)
-    return jnp.where(at_kink & (out > 0), out, -jnp.inf)
-
+    return wrong_way(sys.phi_s, s.held, s.theta, s.omega, s.acc)
 
 def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
     """Recompute theta'' and the held forces and settle the held set's complementarity
@@ -303,34 +182,34 @@ def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
     during the current grid step (``fresh``) are not released before the next one: a force
     sitting on its bound would otherwise be caught and released without end at one instant."""
     def evaluate(s):
-        acc = _acc(sys, s.P, s.theta, s.omega)
-        return eqx.tree_at(lambda x: (x.acc, x.react), s, (acc, _reaction(sys, acc, s.held)))
+        acc = acceleration(sys, s.P, s.theta, s.omega)
+        return eqx.tree_at(lambda x: (x.acc, x.react), s, (acc, reaction(sys, acc, s.held)))
 
     def cond(carry):
         s, i = carry
-        bad = (jnp.max(_violation(sys, s.react, s.held & ~s.fresh)) > SLIP_MARGIN) | \
+        bad = (jnp.max(violation(sys, s.react, s.held & ~s.fresh)) > SLIP_MARGIN) | \
             (jnp.max(_wrong_way(sys, s)) > SLIP_MARGIN)
         return bad & (i < 2 * sys.N)
 
     def body(carry):
         s, i = carry
-        v = _violation(sys, s.react, s.held & ~s.fresh)
+        v = violation(sys, s.react, s.held & ~s.fresh)
         ww = _wrong_way(sys, s)
         release = jnp.max(v) > SLIP_MARGIN
-        e_rel = _argmin_mask(-v)
-        released = _release(sys, s, e_rel, _pick(s.react, e_rel) > sys.upper)
+        e_rel = argmin_mask(-v)
+        released = _release(sys, s, e_rel, pick(s.react, e_rel) > sys.upper)
         # held again, and fresh: not released by slip detection before the next grid step
         # (else a force sitting on its bound would be released and re-held at one instant)
-        held = _hold_at_kink(sys, s, _argmin_mask(-ww))
+        held = _hold_at_kink(sys, s, argmin_mask(-ww))
         s = jax.tree_util.tree_map(lambda x, y: jnp.where(release, x, y), released, held)
         return evaluate(s), i + 1
 
-    return _while_if_needed(cond, body, (evaluate(st), jnp.array(0)), 2 * sys.N, loop_kind)[0]
+    return while_if_needed(cond, body, (evaluate(st), jnp.array(0)), 2 * sys.N, loop_kind)[0]
 
 
 # ---------------------------------------------------------------- one iteration
 
-def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
+def iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
              theta_catch, target, cap) -> PileState:
     t_target = (st.step + 1).astype(st.t.dtype) * dt
     h = t_target - st.t
@@ -341,21 +220,21 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
 
     def f(y):
         th, om, _ = y
-        return om, _acc(sys, P, th, om), rate(om)
+        return om, acceleration(sys, P, th, om), rate(om)
 
     y0 = (st.theta, st.omega, st.dissipated)
     th1, om1, D1 = rk4_step(f, y0, (st.omega, st.acc, rate(st.omega)), h)
-    a1 = _acc(sys, P, th1, om1)
-    r1 = _reaction(sys, a1, st.held)
-    c = _quintic(st.theta, st.omega, st.acc, th1, om1, a1, h)
+    a1 = acceleration(sys, P, th1, om1)
+    r1 = reaction(sys, a1, st.held)
+    c = quintic(st.theta, st.omega, st.acc, th1, om1, a1, h)
     eligible = st.held & ~st.fresh
-    maybe_cross, _, _, _ = _crossing_candidates(c, sys.phi_s, ~st.held)
+    maybe_cross, _, _, _ = crossing_candidates(c, sys.phi_s, ~st.held)
     # a held layer slips when its force leaves the bounds during the step, or at once when it
     # is already outside them: a layer caught in the previous grid step and kept by the
     # ``fresh`` rule (before, it stayed held until some later event's settle, an O(1) delay
     # that made trajectories converge at first order only: docs/benchmarks/workprec.md)
     maybe_slip = jnp.any(eligible & ((r1 > sys.upper) | (r1 < sys.lower)
-                                     | (_violation(sys, st.react, eligible) > SLIP_MARGIN)))
+                                     | (violation(sys, st.react, eligible) > SLIP_MARGIN)))
 
     def no_event(_):
         return eqx.tree_at(
@@ -366,12 +245,12 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
 
     def event(tau, tau_c, n_c, b_c, tau_s, n_s, s_plus):
         tt = jnp.clip(tau, 0.0, 1.0)
-        th_e = jnp.where(st.held, st.theta, _horner(c, tt))
-        om_e = jnp.where(st.held, 0.0, _horner_d(c, tt) / h)
-        cD = _quintic(st.dissipated, rate(st.omega), rate_d(st.omega, st.acc), D1, rate(om1),
+        th_e = jnp.where(st.held, st.theta, horner(c, tt))
+        om_e = jnp.where(st.held, 0.0, horner_d(c, tt) / h)
+        cD = quintic(st.dissipated, rate(st.omega), rate_d(st.omega, st.acc), D1, rate(om1),
                       rate_d(om1, a1), h)
         s = eqx.tree_at(lambda x: (x.t, x.theta, x.omega, x.dissipated, x.n_iter), st,
-                        (st.t + tt * h, th_e, om_e, _horner(cD, tt), st.n_iter + 1))
+                        (st.t + tt * h, th_e, om_e, horner(cD, tt), st.n_iter + 1))
         # --- a free layer reaches its trap point b = +-phi_s (crossing), or a held layer's
         # force leaves the bounds (slip). All variants are built with masks and one rank-one
         # update of P, then settled once: no nested branches, which under vmap would all run.
@@ -379,12 +258,12 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
         e = jnp.where(crossing, n_c, n_s)  # one-hot mask of the layer concerned
         m = e > 0
         b = b_c
-        w = _pick(om_e, e)
+        w = pick(om_e, e)
         # Re-index, then look where the layer goes: if the force beyond the kink turns it back
         # within an excursion w^2 / (2 |theta''|) <= theta_catch (or it is slower than
         # v_catch), it oscillates about its trap with vanishing amplitude: catch it instead.
         col = s.P @ e  # row/column n of the symmetric P
-        pnn = _safe(e @ col)
+        pnn = safe_positive(e @ col)
         th_hop = jnp.where(m, -b, th_e)
         a = col @ (sys.W * sys.force(th_hop, om_e))  # theta''_n after re-indexing
         small = (a * w < 0) & (w * w <= 2.0 * theta_catch * jnp.abs(a))
@@ -395,7 +274,7 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
 
         kn = sys.K @ e
         Pb = s.P @ kn
-        schur = _safe(e @ kn - kn @ Pb)
+        schur = safe_positive(e @ kn - kn @ Pb)
         # catch: P - P e e^T P / P_nn with row/column n zeroed; release: P + u u^T / schur
         u = jnp.where(slip, Pb - e, col)
         coef = jnp.where(slip, 1.0 / schur, jnp.where(caught, -1.0 / pnn, 0.0))
@@ -432,8 +311,8 @@ def _iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
     def first_event(_):
         # a sample outside the cell, or a force outside the bounds at the end, implies an
         # event in (0, 1]: no second check needed
-        tau_c, n_c, b_c = _first_crossing(c, sys.phi_s, ~st.held)
-        tau_s, n_s, s_plus = _slip_time(st.react, r1, sys.lower, sys.upper, eligible)
+        tau_c, n_c, b_c = first_crossing(c, sys.phi_s, ~st.held)
+        tau_s, n_s, s_plus = slip_time(st.react, r1, sys.lower, sys.upper, eligible)
         return event(jnp.minimum(tau_c, tau_s), tau_c, n_c, b_c, tau_s, n_s, s_plus)
 
     return lax.cond(maybe_cross | maybe_slip, first_event, no_event, None)
@@ -468,7 +347,7 @@ def init_state(sys: System, theta, omega, held, loop_kind: str = "lax") -> PileS
     return refresh(sys, st, loop_kind)
 
 
-def advance(sys: System, st: PileState, n_steps: int, dt, v_catch=1e-3, loop_kind: str = "lax",
+def advance(sys: System, st: PileState, n_steps: int, dt, v_catch=V_CATCH, loop_kind: str = "lax",
             *, theta_catch=THETA_CATCH):
     """Advance by ``n_steps`` grid steps of ``dt`` (events handled inside).
 
@@ -487,9 +366,9 @@ def advance(sys: System, st: PileState, n_steps: int, dt, v_catch=1e-3, loop_kin
         return s.step < target
 
     def body(s):
-        return _iterate(sys, s, dt, v_catch, loop_kind, theta_catch, target, cap)
+        return iterate(sys, s, dt, v_catch, loop_kind, theta_catch, target, cap)
 
     # past the cap only steps without an event can follow: at most n_steps more iterations
     max_steps = n_steps * (MAX_ITER_PER_STEP + 1) if isinstance(n_steps, int) else None
-    st = eqxi.while_loop(cond, body, st, max_steps=max_steps, kind=loop_kind)
+    st = while_loop(cond, body, st, max_steps=max_steps, kind=loop_kind)
     return eqx.tree_at(lambda s: s.stalled, st, st.stalled + (st.step < target).astype(jnp.int32))

@@ -42,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..provenance import git_revision, jsonable, versions
+
 __all__ = ["FIGURES", "config", "Reproduction", "write_figure", "load_figure", "redraw",
            "parse_only", "estimate", "classify_top", "moving_block", "STATES"]
 
@@ -276,46 +278,6 @@ def estimate(cfg, figs) -> list[dict]:
 
 # ------------------------------------------------------------------------ provenance
 
-def versions() -> dict:
-    from importlib import metadata
-
-    out = {"python": platform.python_version(), "platform": platform.platform()}
-    for name in ("granjax", "jax", "jaxlib", "numpy", "equinox", "diffrax", "matplotlib", "scipy"):
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = None
-    if out["granjax"] is None:
-        from .. import __version__
-        out["granjax"] = __version__ + " (source tree)"
-    return out
-
-
-def git_revision() -> dict:
-    root = Path(__file__).resolve().parents[1]
-    try:
-        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return dict(commit=rev or None, dirty=bool(dirty),
-                    modified=[l[3:] for l in dirty.splitlines()] if dirty else [])
-    except (OSError, subprocess.SubprocessError):
-        return dict(commit=None, dirty=None, modified=[])
-
-
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return _jsonable(x.tolist())
-    if isinstance(x, np.generic):
-        return _jsonable(x.item())
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    return x
 
 
 # ------------------------------------------------------------------------ classification
@@ -382,8 +344,8 @@ class Reproduction:
         return Params.from_degrees(**base)
 
     def _bar(self, stage, total_steps):
-        from ..drivers import _Progress
-        return _Progress(total_steps, f"{_stage_name(stage):<12}", self.progress)
+        from ..progress import Progress
+        return Progress(total_steps, f"{_stage_name(stage):<12}", self.progress)
 
     def _sweep(self, stage, N, phis, s, over=None, protocol="descending"):
         """Steady points at the angles ``phis`` (one pile at a time). ``descending``: each
@@ -932,7 +894,7 @@ def _write_data(d: Path, arrays: dict, meta: dict) -> None:
     np.savez(d / "data.tmp.npz", **{k: np.asarray(v) for k, v in arrays.items()})
     os.replace(d / "data.tmp.npz", d / "data.npz")
     with open(d / "meta.json.tmp", "w") as f:
-        json.dump(_jsonable(meta), f, indent=1, allow_nan=False)
+        json.dump(jsonable(meta), f, indent=1, allow_nan=False)
     os.replace(d / "meta.json.tmp", d / "meta.json")
 
 
@@ -1157,7 +1119,7 @@ def run(out, *, quick: bool, only=None, dt: float = 0.01, seed: int = 0, progres
     (out / "comparison.md").write_text(comparison(metas, cmd, cfg["mode"]))
     summary = dict(mode=cfg["mode"], figures=list(figs), stage_wall_s=rep.walls, wall_s=wall,
                    plan=plan, versions=ver, git=git, command=cmd)
-    (out / "summary.json").write_text(json.dumps(_jsonable(summary), indent=1))
+    (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=1))
     log.write(f"granjax reproduce: done in {wall:.1f} s wall ("
               + ", ".join(f"{k} {v:.1f} s" for k, v in rep.walls.items()) + f"); see {out / 'comparison.md'}\n")
     return summary

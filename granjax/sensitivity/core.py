@@ -56,7 +56,6 @@ import math
 import time
 
 import equinox as eqx
-import equinox.internal as eqxi
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -64,7 +63,8 @@ from jax import lax
 
 from .. import exact
 from ..integrators import naive, stickslip
-from ..drivers import SimulationError, _check_inputs, run_pile
+from ..integrators.loops import while_loop
+from ..drivers import SimulationError, check_inputs, run_pile
 from ..params import Params, RunSpec
 from ..system import make_system
 
@@ -237,7 +237,7 @@ def _one_grain_loop(sys, st, dyn, n_tr, n_end, v_catch, theta_catch, loop_kind, 
 
     def body(r):
         old = r.st
-        s = stickslip._iterate(sys, old, dt, v_catch, loop_kind, theta_catch, n_end, cap)
+        s = stickslip.iterate(sys, old, dt, v_catch, loop_kind, theta_catch, n_end, cap)
         x = sys.displacement(s.theta, s.k)
         # a forward crossing happened in this sub-step: s.t is its (differentiable) time and
         # theta = +phi_s, the same point of the orbit every period
@@ -259,7 +259,7 @@ def _one_grain_loop(sys, st, dyn, n_tr, n_end, v_catch, theta_catch, loop_kind, 
             t_b=jnp.where(later, s.t, r.t_b), k_b=jnp.where(later, k, r.k_b),
             n_a=r.n_a + fwd.astype(r.n_a.dtype), n_m=r.n_m + mid.astype(r.n_m.dtype))
 
-    return eqxi.while_loop(cond, body, rec, kind=loop_kind,
+    return while_loop(cond, body, rec, kind=loop_kind,
                            checkpoints=checkpoints if loop_kind == "checkpointed" else None,
                            max_steps=None)
 
@@ -497,7 +497,7 @@ def gradient(params: Params, run: RunSpec, observable: str = "v_top", wrt=PARAME
     elif m == "closed_form":
         res = _closed_form(params, observable, wrt)
     else:
-        _check_inputs(params, run)
+        check_inputs(params, run)
         if m == "periodic":
             res = _periodic(params, run, observable, wrt, mode, key, checkpoints)
         else:

@@ -61,7 +61,7 @@ from jax import lax
 import numpy as np
 
 from ..integrators import stickslip
-from ..drivers import SimulationError, _Carry, _advance, _advance_chunk, _check_inputs, _start
+from ..drivers import SimulationError, Carry, advance, advance_chunk, check_inputs, start
 from ..params import Params, RunSpec, validate_finite
 from ..system import make_system
 from .core import PARAMETERS, _check_wrt, flow_measures
@@ -116,26 +116,26 @@ def _as_float(params: Params) -> Params:
 
 
 @eqx.filter_jit
-def _initial(params: Params, key, run: RunSpec) -> _Carry:
+def _initial(params: Params, key, run: RunSpec) -> Carry:
     """The start of ``run`` (no transient)."""
-    return _start(make_system(params, trap=run.model == "trap", dtype=_dtype()), key, run, "lax")
+    return start(make_system(params, trap=run.model == "trap", dtype=_dtype()), key, run, "lax")
 
 
 @eqx.filter_jit
-def _prepare(params: Params, key, n_steps, run: RunSpec) -> _Carry:
+def _prepare(params: Params, key, n_steps, run: RunSpec) -> Carry:
     """Random (or rest) start of ``run``, then ``n_steps`` grid steps: the state a replica of
     ``simulate`` has at the end of its transient."""
     sys = make_system(params, trap=run.model == "trap", dtype=_dtype())
-    return _run_steps(sys, _start(sys, key, run, "lax"), n_steps, run)
+    return _run_steps(sys, start(sys, key, run, "lax"), n_steps, run)
 
 
-def _run_steps(sys, c: _Carry, n_steps, run: RunSpec) -> _Carry:
+def _run_steps(sys, c: Carry, n_steps, run: RunSpec) -> Carry:
     """``n_steps`` (traced) grid steps as checked chunks of ``run.chunk``, the last one shorter
     (one loop body: compiled once for every length)."""
     n_chunks = (n_steps + run.chunk - 1) // run.chunk
 
     def body(i, cc):
-        return _advance_chunk(sys, cc, jnp.minimum(run.chunk, n_steps - i * run.chunk), run, "lax")
+        return advance_chunk(sys, cc, jnp.minimum(run.chunk, n_steps - i * run.chunk), run, "lax")
     return lax.fori_loop(0, n_chunks, body, c)
 
 
@@ -147,7 +147,7 @@ def _pieces(n: int, chunk: int) -> int:
     return m
 
 
-def _segment(params: Params, c: _Carry, n_sub: int, sub_steps: int, run: RunSpec):
+def _segment(params: Params, c: Carry, n_sub: int, sub_steps: int, run: RunSpec):
     """Advance ``c`` by n_sub pieces of ``sub_steps`` grid steps under ``params``; returns the
     final carry and the displacements at the n_sub + 1 piece boundaries (n_sub + 1, N).
 
@@ -162,7 +162,7 @@ def _segment(params: Params, c: _Carry, n_sub: int, sub_steps: int, run: RunSpec
     m = _pieces(sub_steps, run.chunk)
 
     def piece(cc, _):  # sub_steps grid steps as m checked chunks (loops: compiled once)
-        cc = lax.fori_loop(0, m, lambda i, x: _advance_chunk(sys, x, sub_steps // m, run, "lax"), cc)
+        cc = lax.fori_loop(0, m, lambda i, x: advance_chunk(sys, x, sub_steps // m, run, "lax"), cc)
         return cc, sys.displacement(cc.st.theta, cc.st.k)
 
     c, xs = lax.scan(piece, c, None, length=n_sub)
@@ -170,7 +170,7 @@ def _segment(params: Params, c: _Carry, n_sub: int, sub_steps: int, run: RunSpec
 
 
 @eqx.filter_jit
-def _window(params: Params, c: _Carry, wrt, n_sub: int, sub_steps: int, run: RunSpec):
+def _window(params: Params, c: Carry, wrt, n_sub: int, sub_steps: int, run: RunSpec):
     """One window of n_sub * sub_steps grid steps from ``c``; the tangent w.r.t. ``wrt``
     starts from zero at the window's start (forward mode, one tangent per parameter, the
     primal shared). Returns (carry, marks (n_sub + 1, N), tangents (len(wrt), n_sub + 1, N)).
@@ -193,7 +193,7 @@ def _dynamics(run: RunSpec) -> RunSpec:
                    batching=run.batching)
 
 
-def _raise_if_bad(c: _Carry, params: Params, run: RunSpec, what: str):
+def _raise_if_bad(c: Carry, params: Params, run: RunSpec, what: str):
     bad, stalled, t = bool(np.asarray(c.bad)), int(np.asarray(c.st.stalled)), float(np.asarray(c.st.t))
     if bad:
         raise SimulationError(f"{what}: the run at phi = {math.degrees(float(params.phi)):g} deg blew up "
@@ -289,7 +289,7 @@ def windowed_gradient(params: Params, run: RunSpec, observable: str = "H_b", wrt
         raise ValueError(f"spinup = {spinup:g} must be one of the lags k * tau / n_sub")
     if states is not None and len(states) != run.replicas:
         raise ValueError(f"states has {len(states)} entries for {run.replicas} replicas")
-    _check_inputs(params, run)
+    check_inputs(params, run)
     p = _as_float(params)
     key = jax.random.PRNGKey(run.seed) if key is None else key
     n_tr = jnp.asarray(run.n_steps(run.t_transient))
@@ -407,7 +407,7 @@ def _assemble(marks, tangs, observable, wrt, tau, n_sub, j_spin, run, wall):
 
 # ------------------------------------------------------------------ ensembles and the reference
 
-def _shallow_start(sys, key, run: RunSpec, flowing: int) -> _Carry:
+def _shallow_start(sys, key, run: RunSpec, flowing: int) -> Carry:
     """The top ``flowing`` layers random as in ``RunSpec.start = "random"``, the others held
     at rest in their traps (theta = -phi_s)."""
     N, dtype = sys.N, _dtype()
@@ -417,17 +417,17 @@ def _shallow_start(sys, key, run: RunSpec, flowing: int) -> _Carry:
     omega = jnp.where(top, -run.omega0 * jax.random.uniform(k2, (N,), dtype), 0.0)
     st = stickslip.init_state(sys, theta, omega, ~top & sys.trap, "lax")
     e = sys.energy(st.theta, st.omega, st.k)
-    return _Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype), bad=jnp.array(False))
+    return Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype), bad=jnp.array(False))
 
 
 @eqx.filter_jit
-def _prepare_shallow(params: Params, key, n_steps, flowing: int, run: RunSpec) -> _Carry:
+def _prepare_shallow(params: Params, key, n_steps, flowing: int, run: RunSpec) -> Carry:
     sys = make_system(params, trap=run.model == "trap", dtype=_dtype())
     return _run_steps(sys, _shallow_start(sys, key, run, flowing), n_steps, run)
 
 
 @eqx.filter_jit
-def _continue(params: Params, c: _Carry, n_steps, run: RunSpec) -> _Carry:
+def _continue(params: Params, c: Carry, n_steps, run: RunSpec) -> Carry:
     sys = make_system(params, trap=run.model == "trap", dtype=_dtype())
     return _run_steps(sys, c, n_steps, run)
 
@@ -459,7 +459,7 @@ def prepare_states(params: Params, run: RunSpec, *, mothers: int, per_mother: in
 
 
 @eqx.filter_jit
-def _branch(params: Params, c: _Carry, n_sub: int, sub_steps: int, run: RunSpec):
+def _branch(params: Params, c: Carry, n_sub: int, sub_steps: int, run: RunSpec):
     return _segment(_as_float(params), c, n_sub, sub_steps, run)
 
 
@@ -602,7 +602,7 @@ def fd_gradient(params: Params, run: RunSpec, observable: str = "H_b", wrt=("phi
 
 # ------------------------------------------------------------------ the plain (invalid) gradient
 
-def trajectory_gradient(params: Params, state: _Carry, run: RunSpec, observable: str = "H_b",
+def trajectory_gradient(params: Params, state: Carry, run: RunSpec, observable: str = "H_b",
                         wrt=("phi",), *, T: float = 100.0, n_sub: int = 10) -> dict:
     """The plain gradient d O(<v>_t)/dp of ONE trajectory, by forward mode through the whole
     averaging time, from a prepared ``state`` (tangent zero there), at the times
@@ -634,7 +634,7 @@ def trajectory_gradient(params: Params, state: _Carry, run: RunSpec, observable:
 # ------------------------------------------------------------------ Lyapunov exponent
 
 @eqx.filter_jit
-def _state_jvp(params: Params, c: _Carry, dth, dom, n_steps: int, run: RunSpec):
+def _state_jvp(params: Params, c: Carry, dth, dom, n_steps: int, run: RunSpec):
     """Advance ``c`` by n_steps with the tangent (dth, dom) of the free layers' angles and
     velocities; returns the new carry and the tangent at its end."""
     sys = make_system(_as_float(params), trap=run.model == "trap", dtype=_dtype())
@@ -644,7 +644,7 @@ def _state_jvp(params: Params, c: _Carry, dth, dom, n_steps: int, run: RunSpec):
         st = eqx.tree_at(lambda s: (s.theta, s.omega), c.st, (th, om))
         if run.method == "stickslip":
             st = stickslip.refresh(sys, st, "lax")
-        cc = _advance(sys, eqx.tree_at(lambda x: x.st, c, st), n_steps, run, "lax")
+        cc = advance(sys, eqx.tree_at(lambda x: x.st, c, st), n_steps, run, "lax")
         return cc, (cc.st.theta, cc.st.omega)
 
     (cc, _), (_, (t_th, t_om)) = jax.jvp(f, (c.st.theta, c.st.omega),
@@ -652,7 +652,7 @@ def _state_jvp(params: Params, c: _Carry, dth, dom, n_steps: int, run: RunSpec):
     return cc, t_th, t_om
 
 
-def lyapunov(params: Params, state: _Carry, run: RunSpec, *, T: float = 50.0,
+def lyapunov(params: Params, state: Carry, run: RunSpec, *, T: float = 50.0,
              renorm: float = 1.0, key=None) -> dict:
     """Largest Lyapunov exponent (per time unit) from the growth of a tangent of the state
     (Benettin: carried by ``jax.jvp`` through the stick-slip integrator, saltation at the traps

@@ -1,0 +1,30 @@
+"""The one seam to ``equinox.internal``: bounded while loops that reverse-mode autodiff can go
+through (``kind="checkpointed"``). No other module of granjax imports ``equinox.internal``, so
+an equinox release that changes it breaks this file only."""
+
+from __future__ import annotations
+
+import equinox.internal as eqxi
+from jax import lax
+
+__all__ = ["while_loop", "while_if_needed", "LOOP_KINDS"]
+
+LOOP_KINDS = ("lax", "checkpointed", "bounded")
+"""``"lax"``: ``lax.while_loop`` (forward mode, fastest); ``"checkpointed"``: reverse-mode
+differentiable with recursive checkpointing (needs ``max_steps``); ``"bounded"``: reverse-mode
+by a nested scan."""
+
+
+def while_loop(cond, body, init, *, max_steps=None, kind: str = "lax", **kwargs):
+    """``equinox.internal.while_loop(cond, body, init, max_steps=..., kind=...)``."""
+    return eqxi.while_loop(cond, body, init, max_steps=max_steps, kind=kind, **kwargs)
+
+
+def while_if_needed(cond, body, init, max_steps: int, loop_kind: str):
+    """``while_loop(cond, body, init)``, entered only when ``cond(init)`` holds.
+
+    Most events leave nothing to settle and no neighbour to catch, and on XLA:CPU a while loop
+    costs far more than this one test (measured: unguarded, the settle loop made a flowing
+    N = 50 run ~1.4x slower at 24 deg)."""
+    loop = lambda c: while_loop(cond, body, c, max_steps=max_steps, kind=loop_kind)
+    return lax.cond(cond(init), loop, lambda c: c, init)
