@@ -1,4 +1,5 @@
-"""Shared helpers: machine/version record, timing, writing the markdown and JSON outputs."""
+"""Shared helpers: machine/version record, timing, writing the markdown and JSON outputs, and
+the few state helpers more than one benchmark uses."""
 
 from __future__ import annotations
 
@@ -16,7 +17,9 @@ import time
 from importlib import metadata
 from pathlib import Path
 
+import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from granjax.provenance import jsonable
@@ -66,13 +69,27 @@ def loadavg() -> list[float] | None:
         return None
 
 
-def command_line() -> str:
-    """The command as typed from the repository root (``python -m benchmarks ...``)."""
-    return "python -m benchmarks " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+def started_as() -> str | None:
+    """The benchmarks module this process was started as with ``python -m`` (``benchmarks``
+    for the registry, ``python -m benchmarks NAME``; ``benchmarks.studies.nilss`` for
+    ``python -m benchmarks.studies.nilss``), or None when it was started otherwise (pytest, a
+    script)."""
+    spec = getattr(sys.modules.get("__main__"), "__spec__", None)
+    name = getattr(spec, "name", None) or ""
+    if name.split(".")[0] != "benchmarks":
+        return None
+    return name.removesuffix(".__main__")
 
 
-def environment() -> dict:
-    """Machine, versions, command, date: recorded in every output."""
+def command_line(module: str = "benchmarks") -> str:
+    """The command of this process as typed from the repository root, ``python -m MODULE ARGS``:
+    MODULE is ``started_as()``, or ``module`` when the process was not started as a benchmarks
+    module; ARGS are the process's arguments, quoted."""
+    return f"python -m {started_as() or module} " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def environment(module: str = "benchmarks") -> dict:
+    """Machine, versions, command (``command_line(module)``), date: recorded in every output."""
     dev = jax.devices()[0]
     return dict(
         cpu_model=_cpu_model(),
@@ -84,7 +101,7 @@ def environment() -> dict:
         jax=_version("jax"), jaxlib=_version("jaxlib"), diffrax=_version("diffrax"),
         equinox=_version("equinox"), numpy=np.__version__,
         x64=bool(jax.config.jax_enable_x64),
-        command=command_line(),
+        command=command_line(module),
         date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC"),
         git=_git(),
         loadavg_start=loadavg(),
@@ -123,6 +140,12 @@ def write_outputs(out_dir: str | Path, name: str, env: dict, payload: dict, mark
 
 def block(x):
     return jax.block_until_ready(x)
+
+
+def to_naive(st):
+    """The same ``PileState`` for the naive (and imex) method: nothing held, P zero (those
+    methods never read P)."""
+    return eqx.tree_at(lambda s: (s.held, s.P), st, (jnp.zeros_like(st.held), jnp.zeros_like(st.P)))
 
 
 def time_compiled(fn, args, reps: int) -> list[float]:

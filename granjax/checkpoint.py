@@ -18,7 +18,6 @@ DIR``) and ``granjax.ramp.ramp`` (``checkpoint=path, resume=True``).
 
 from __future__ import annotations
 
-import functools
 import json
 import os
 import warnings

@@ -29,6 +29,17 @@ import warnings
 from pathlib import Path
 from typing import Sequence, get_args
 
+import jax
+import numpy as np
+
+from . import drivers, full, sharding
+from . import reproduce as R
+from . import sensitivity as G
+from .drivers import SimulationError, enable_x64
+from .integrators import METHODS
+from .params import REFERENCE, Model, Params, RunSpec, Start
+from .provenance import granjax_version, jsonable, provenance
+
 __all__ = ["main", "build_parser", "phi_grid", "version"]
 
 PROG = "granjax"
@@ -58,22 +69,8 @@ class _Parser(argparse.ArgumentParser):
 # ------------------------------------------------------------------------ version
 
 def version() -> str:
-    """granjax's version: the installed distribution's, else the source tree's pyproject."""
-    from importlib import metadata
-
-    try:
-        return metadata.version("granjax")
-    except metadata.PackageNotFoundError:
-        pass
-    try:
-        import tomllib
-
-        data = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
-        if data.get("project", {}).get("name") == "granjax":
-            return str(data["project"]["version"])
-    except (OSError, ValueError, KeyError):
-        pass
-    return "unknown"
+    """granjax's version (``granjax.provenance.granjax_version``)."""
+    return granjax_version()
 
 
 def _version_line() -> str:
@@ -90,16 +87,12 @@ def _version_line() -> str:
 
 def _defaults():
     """Defaults from the library (the paper's reference case and RunSpec), not restated here."""
-    from .params import REFERENCE, RunSpec
-
     return REFERENCE, RunSpec()
 
 
 def _choices():
-    from .params import Method, Model, Start
-
     # "full": Eqs. (5)-(6), granjax.full (not a RunSpec model: its own integrator)
-    return get_args(Start), get_args(Method), get_args(Model) + ("full",)
+    return get_args(Start), tuple(METHODS), get_args(Model) + ("full",)
 
 
 def _add_pile(p: argparse.ArgumentParser, ref: dict, *, with_phi: bool) -> None:
@@ -319,8 +312,6 @@ def phi_grid(start: float, stop: float, step: float):
     """Angles start, start + step, ..., up to stop (included when within 1e-9 step of the
     grid). Raises ``CLIError`` naming --phi-range for a non-finite value, step <= 0 or an
     empty range."""
-    import numpy as np
-
     vals = (start, stop, step)
     if not all(math.isfinite(v) for v in vals):
         raise CLIError(f"phi-range = {start:g} {stop:g} {step:g} must be finite numbers "
@@ -338,8 +329,6 @@ def phi_grid(start: float, stop: float, step: float):
 
 def _build(args, phi=None):
     """Params and RunSpec from the parsed options; their validation raises ValueError."""
-    from .params import Params, RunSpec
-
     params = Params.from_degrees(N=args.N, phi=args.phi if phi is None else phi,
                                  phi_s=args.phi_s, rho=args.rho, J=args.J)
     run = RunSpec(dt=args.dt, t_transient=args.t_transient, t_average=args.t_average,
@@ -358,38 +347,16 @@ def _with_flag(msg: str, command: str | None = None) -> str:
     return f"{msg} ({flag})" if flag else msg
 
 
-def _clean(x):
-    """JSON-safe copy: non-finite floats become None (a guard; to_json already does this)."""
-    if isinstance(x, dict):
-        return {str(k): _clean(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_clean(v) for v in x]
-    if isinstance(x, bool) or x is None or isinstance(x, (int, str)):
-        return x
-    if isinstance(x, float):
-        return x if math.isfinite(x) else None
-    try:  # numpy scalars
-        import numpy as np
-
-        if isinstance(x, np.generic):
-            return _clean(x.item())
-        if isinstance(x, np.ndarray):
-            return _clean(x.tolist())
-    except ImportError:  # pragma: no cover
-        pass
-    return x
 
 
 def _provenance() -> dict:
     """What makes a results file traceable: package versions and git revision (the same
     entries as a checkpoint's and as ``granjax reproduce``'s meta.json)."""
-    from .provenance import provenance
-
     return dict(provenance())
 
 
 def _dump(obj, out) -> None:
-    out.write(json.dumps(_clean(obj), allow_nan=False) + "\n")
+    out.write(json.dumps(jsonable(obj), allow_nan=False) + "\n")
     out.flush()
 
 
@@ -409,7 +376,8 @@ def _header(j: dict, sweep: bool) -> list[str]:
         f"pile: N = {j['N']}, {phi}phi_s = {j['phi_s']:g} deg, rho = {j['rho']:g}, J = {j['J']:g}",
         f"run:  start {j['start']}, seed {j['seed']}, method {j['method']}, model {j['model']}, "
         f"dt = {j['dt']:g}, t_transient = {j['t_transient']:g}, t_average = {j['t_average']:g}, "
-        f"replicas {j['replicas']}, batches {j['batches']}, v_catch = {j['v_catch']:g}, theta_catch = {j['theta_catch']:g}, "
+        f"replicas {j['replicas']}, batches {j['batches']}, v_catch = {j['v_catch']:g}, "
+        f"theta_catch = {j['theta_catch']:g}, "
         f"omega0 = {j['omega0']:g}",
     ]
 
@@ -469,10 +437,6 @@ def _table_sweep(obj: dict, out) -> None:
 def _precision(float32: bool):
     """float64 (``enable_x64()``) unless float32 is asked for; the previous setting is put back
     afterwards (for in-process callers)."""
-    import jax
-
-    from .drivers import enable_x64
-
     prev = bool(jax.config.read("jax_enable_x64"))
     if float32:
         jax.config.update("jax_enable_x64", False)
@@ -506,28 +470,24 @@ def _one_line_warnings(err):
 # ------------------------------------------------------------------------ commands
 
 def _cmd_simulate(args, out) -> None:
-    from . import drivers as S
 
     params, run = _build(args)
     with _precision(args.float32):
         if args.model == "full":
-            from . import full
             if args.method != "stickslip":
                 raise CLIError(f"method = {args.method!r}: the full model has one integrator "
                                "(--method stickslip) (--method)")
             res = full.simulate_full(params, run, progress=args.progress)
         else:
-            res = S.simulate(params, run, progress=args.progress)
+            res = drivers.simulate(params, run, progress=args.progress)
     j = res.to_json()
     if args.json:
         _dump(j | _provenance(), out)
     else:
-        _table_simulate(_clean(j), out)
+        _table_simulate(jsonable(j), out)
 
 
 def _cmd_sweep(args, out) -> None:
-    from . import drivers as S
-    from . import sharding
 
     phis = phi_grid(*args.phi_range)
     if args.model == "full":
@@ -540,7 +500,7 @@ def _cmd_sweep(args, out) -> None:
     except ValueError as e:
         raise CLIError(f"{e} (--devices)") from None
     with _precision(args.float32):
-        results, wall, comp = S.sweep(params, phis, run, progress=args.progress,
+        results, wall, comp = drivers.sweep(params, phis, run, progress=args.progress,
                                       devices=args.devices, checkpoint=args.resume)
     if not sharding.is_main_process():  # several hosts: process 0 reports
         return
@@ -552,12 +512,10 @@ def _cmd_sweep(args, out) -> None:
     if args.json:
         _dump(obj, out)
     else:
-        _table_sweep(_clean(obj), out)
+        _table_sweep(jsonable(obj), out)
 
 
 def _cmd_reproduce(args, out) -> None:
-    from . import reproduce as R
-    from .params import RunSpec
 
     figs = R.parse_only(args.only)
     RunSpec(dt=args.dt, seed=args.seed)  # validation (exit 2 naming --dt / --seed)
@@ -597,7 +555,6 @@ def _cmd_reproduce(args, out) -> None:
 
 
 def _cmd_plot(args, out) -> None:
-    from . import reproduce as R
 
     if args.output and len(args.paths) > 1:
         raise CLIError("output = one PNG path, but several figures were given (--output)")
@@ -611,9 +568,6 @@ _GRAD_FLAGS = {"observable": "--observable", "wrt": "--wrt", "method": "--method
 
 
 def _cmd_grad(args, out) -> None:
-    from . import sensitivity as G
-    from .params import Params, RunSpec
-
     def flagged(e):
         msg = " ".join(str(e).split())
         name = msg.split(" ", 1)[0]
@@ -630,7 +584,7 @@ def _cmd_grad(args, out) -> None:
         with _precision(False):
             res = G.gradient(params, run, args.observable, args.wrt, method=args.method,
                              mode=args.mode)
-    except NotImplementedError as e:  # method 'fd'/'windowed' without granjax.shadowing
+    except NotImplementedError as e:  # method 'fd'/'windowed' without granjax.sensitivity.shadowing
         raise CLIError(f"method = {args.method!r}: {' '.join(str(e).split())} (--method)") from None
     except ValueError as e:
         raise flagged(e) from None
@@ -672,8 +626,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
 
     out, err = sys.stdout, sys.stderr
-    from .drivers import SimulationError
-
     try:
         with _one_line_warnings(err):
             args.handler(args, out)

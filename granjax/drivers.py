@@ -22,24 +22,24 @@ import math
 import sys as _sys
 import time
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jax import lax
 import numpy as np
+from jax import lax
 
-from . import checkpoint as _ckpt, model, sharding
-from .integrators import imex, naive, stickslip
+from . import checkpoint as _ckpt
+from . import model, sharding
+from .integrators import AbstractIntegrator, events
 from .observables import summarize
-from .progress import Progress
-from .provenance import jsonable
 from .params import Params, RunSpec, validate_finite
-from .system import PileState, System, make_system
+from .progress import Progress
+from .results import Result, SweepResult
+from .system import PileState, System
 
-__all__ = ["SimulationError", "Result", "initial_state", "run_pile", "simulate", "sweep",
+__all__ = ["SimulationError", "Result", "SweepResult", "initial_state", "run_pile", "simulate", "sweep",
            "enable_x64"]
 
 
@@ -61,52 +61,70 @@ def default_dtype():
 
 # ------------------------------------------------------------------------ initial conditions
 
-def initial_state(sys: System, key, run: RunSpec, loop_kind: str = "lax") -> PileState:
-    """``random``: theta_n ~ U(-phi_s, phi_s), theta'_n ~ -omega0 U(0, 1) (downhill), nothing
-    held. ``rest``: every layer in its trap (theta_n = -phi_s, theta'_n = 0), held (no-trap
-    model: nothing can be held, so it starts at theta = -phi_s with zero velocity, free)."""
+def initial_arrays(sys: System, key, run: RunSpec):
+    """The initial (theta, omega, held) of ``run.start`` for one replica.
+
+    ``random``: theta_n ~ U(-phi_s, phi_s), theta'_n ~ -omega0 U(0, 1) (downhill), nothing held.
+    ``rest``: every layer in its trap (theta_n = -phi_s, theta'_n = 0), held (no-trap model:
+    nothing can be held, so it starts at theta = -phi_s with zero velocity, free).
+
+    Args:
+        sys: the pile's constants; key: a JAX PRNG key; run: the run's settings.
+    Returns:
+        (theta, omega, held): (N,) rad, (N,) rad per time unit, (N,) bool.
+    """
     N, dtype = sys.N, default_dtype()
     if run.start == "random":
         k1, k2 = jax.random.split(key)
         theta = jax.random.uniform(k1, (N,), dtype, -1.0, 1.0) * sys.phi_s
         omega = -run.omega0 * jax.random.uniform(k2, (N,), dtype)
-        held = jnp.zeros(N, bool)
-    else:
-        theta = -sys.phi_s * jnp.ones(N, dtype)
-        omega = jnp.zeros(N, dtype)
-        held = jnp.full(N, sys.trap)
-    st = stickslip.init_state(sys, theta, omega, held, loop_kind)
-    if run.method in ("naive", "imex"):
-        st = eqx.tree_at(lambda s: (s.held, s.P), st, (jnp.zeros(N, bool), jnp.zeros((N, N), dtype)))
-    return st
+        return theta, omega, jnp.zeros(N, bool)
+    return -sys.phi_s * jnp.ones(N, dtype), jnp.zeros(N, dtype), jnp.full(N, sys.trap)
+
+
+def integrator_of(run: RunSpec, loop_kind: str | None = None) -> AbstractIntegrator:
+    """``run.integrator``, with its event loops of ``loop_kind`` when one is given
+    (``"checkpointed"`` for reverse-mode autodiff)."""
+    integ = run.integrator
+    return integ if loop_kind is None else integ.with_loop(loop_kind)
+
+
+def initial_state(sys: System, key, run: RunSpec, loop_kind: str | None = None) -> PileState:
+    """The integrator's state at t = 0 from ``initial_arrays``."""
+    return integrator_of(run, loop_kind).init(sys, *initial_arrays(sys, key, run))
 
 
 # ------------------------------------------------------------------------ chunked advance
 
 class Carry(eqx.Module):
+    """What the driver carries per run between chunks.
+
+    Fields:
+        st: the integrator's state (``PileState``, or the full model's).
+        e_prev: energy after the last chunk (units m g d).
+        max_rise: largest energy rise from one chunk to the next (<= 0 up to round-off).
+        bad: non-finite, or |theta'| dt > phi_s (the step no longer resolves a cell).
+    """
+
     st: PileState
     e_prev: jax.Array
     max_rise: jax.Array
-    bad: jax.Array  # non-finite, or |theta'| dt > phi_s (the step no longer resolves a cell)
+    bad: jax.Array
 
 
-def advance_chunk(sys: System, c: Carry, n, run: RunSpec, loop_kind: str) -> Carry:
-    if run.method == "naive":
-        st = naive.advance(sys, c.st, n, run.dt)
-    elif run.method == "imex":
-        st = imex.advance(sys, c.st, n, run.dt)
-    else:
-        st = stickslip.advance(sys, c.st, n, run.dt, run.v_catch, loop_kind,
-                               theta_catch=run.theta_catch)
-        st = stickslip.refresh(sys, st, loop_kind)
-    e = sys.energy(st.theta, st.omega, st.k)
+def advance_chunk(sys: System, c: Carry, n, run: RunSpec, loop_kind: str | None = None) -> Carry:
+    """One chunk of ``n`` grid steps by the run's integrator, then its end-of-chunk work and
+    the checks (energy rise, non-finite or too fast)."""
+    integ = integrator_of(run, loop_kind)
+    st = integ.end_chunk(sys, integ.advance(sys, c.st, n, run.dt))
+    e = integ.energy(sys, st)
     finite = jnp.all(jnp.isfinite(st.theta)) & jnp.all(jnp.isfinite(st.omega)) & jnp.isfinite(e)
     too_fast = jnp.max(jnp.abs(st.omega)) * run.dt > sys.phi_s
     return Carry(st=st, e_prev=e, max_rise=jnp.maximum(c.max_rise, e - c.e_prev),
-                  bad=c.bad | ~finite | too_fast)
+                 bad=c.bad | ~finite | too_fast)
 
 
-def advance(sys: System, c: Carry, n_steps, run: RunSpec, loop_kind: str) -> Carry:
+def advance(sys: System, c: Carry, n_steps, run: RunSpec, loop_kind: str | None = None) -> Carry:
     """Advance by n_steps grid steps in chunks of ``run.chunk`` with a check after each.
     n_steps may be traced (one compilation for every length) or a Python int (scan: reverse-
     mode differentiable with loop_kind='checkpointed')."""
@@ -117,14 +135,22 @@ def advance(sys: System, c: Carry, n_steps, run: RunSpec, loop_kind: str) -> Car
     return advance_chunk(sys, c, rem, run, loop_kind)
 
 
-def start(sys: System, key, run: RunSpec, loop_kind: str) -> Carry:
-    st = initial_state(sys, key, run, loop_kind)
-    e = sys.energy(st.theta, st.omega, st.k)
+def start(sys: System, key, run: RunSpec, loop_kind: str | None = None) -> Carry:
+    """The carry of one run at t = 0."""
+    integ = integrator_of(run, loop_kind)
+    st = integ.init(sys, *initial_arrays(sys, key, run))
+    e = integ.energy(sys, st)
     return Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype), bad=jnp.array(False))
 
 
 def marks_of_carry(sys: System, c: Carry):
+    """The displacements x_n (N,) of the run's state (``granjax.model.displacement``)."""
     return sys.displacement(c.st.theta, c.st.k)
+
+
+def system_of(params: Params, run: RunSpec) -> System:
+    """The derived constants the run's integrator works with (built inside ``jit``)."""
+    return run.integrator.make_system(params, run)
 
 
 def batch_lengths(run: RunSpec) -> list[int]:
@@ -134,14 +160,25 @@ def batch_lengths(run: RunSpec) -> list[int]:
     return [n // B + (1 if b < n % B else 0) for b in range(B)]
 
 
-def run_pile(params: Params, key, run: RunSpec, loop_kind: str = "lax") -> dict:
+def run_pile(params: Params, key, run: RunSpec, loop_kind: str | None = None) -> dict:
     """Traceable run of one replica: transient, then the averaging window in batches.
 
-    Returns arrays: ``marks`` (B + 1, N) displacements at the batch boundaries, ``k0``/``k1``
-    hop counts at the window's ends, ``energy_start``, ``energy_end``, ``dissipated``,
-    ``max_energy_rise``, ``bad``, ``stalled``, counters. Use under jit/vmap/grad
-    (loop_kind='checkpointed' for reverse mode)."""
-    sys = make_system(params, trap=run.model == "trap", dtype=default_dtype())
+    A pure function of ``params`` (jit, vmap, ``jax.grad``); lengths are static Python ints.
+
+    Args:
+        params: one parameter set (radians); its float leaves may be traced.
+        key: JAX PRNG key of the random start.
+        run: how to run (durations, dt, start, method).
+        loop_kind: the event loops' kind (``None``: the integrator's own, ``"lax"``;
+            ``"checkpointed"`` for reverse-mode autodiff).
+
+    Returns:
+        dict of arrays: ``marks`` (B + 1, N) displacements (grain diameters) at the batch
+        boundaries, ``k0``/``k1`` (N,) hop counts at the window's ends, ``energy_start``,
+        ``energy_end``, ``dissipated`` (m g d), ``max_energy_rise``, ``bad``, ``stalled``, the
+        counters, and the end state ``theta``, ``omega``, ``held``.
+    """
+    sys = system_of(params, run)
     c = start(sys, key, run, loop_kind)
     e0 = c.e_prev
     c = advance(sys, c, run.n_steps(run.t_transient), run, loop_kind)
@@ -149,58 +186,21 @@ def run_pile(params: Params, key, run: RunSpec, loop_kind: str = "lax") -> dict:
     for nb in batch_lengths(run):
         c = advance(sys, c, nb, run, loop_kind)
         marks.append(marks_of_carry(sys, c))
-    return outputs(sys, c, e0, jnp.stack(marks), k0)
+    return outputs(run, c, e0, jnp.stack(marks), k0)
 
 
-def outputs(sys, c: Carry, e0, marks, k0):
+def outputs(run: RunSpec, c: Carry, e0, marks, k0) -> dict:
+    """The raw per-run arrays of a finished run: the displacement marks (B + 1, N), the hop
+    counts at the window's ends, the energies, the flags and counters, the end state, and the
+    integrator's own extra entries (``AbstractIntegrator.outputs``)."""
     st = c.st
     return dict(marks=marks, k0=k0, k1=st.k, energy_start=e0, energy_end=c.e_prev,
                 dissipated=st.dissipated, max_energy_rise=c.max_rise, bad=c.bad,
-                stalled=st.stalled, n_hops=st.n_hops, n_catches=st.n_catches,
-                n_slips=st.n_slips, n_iter=st.n_iter, steps=st.step, t=st.t,
-                theta=st.theta, omega=st.omega, held=st.held)
+                stalled=st.stalled, n_iter=st.n_iter, steps=st.step, t=st.t,
+                theta=st.theta, omega=st.omega, held=st.held) | run.integrator.outputs(st)
 
 
 # ------------------------------------------------------------------------ the user's edge
-
-@dataclass
-class Result:
-    """Statistics of one parameter set (numpy / Python numbers; angles in degrees)."""
-
-    params: dict
-    run: dict
-    stats: dict
-    raw: dict = field(repr=False)
-    wall_s: float = 0.0
-    compile_s: float = 0.0
-
-    def __getitem__(self, k):
-        return self.stats[k]
-
-    def to_json(self) -> dict:
-        """The CLI's JSON object (lists and floats; NaN as None)."""
-        s = self.stats
-        out = {k: jsonable(s[k]) for k in ("v_mean", "v_mean_err", "Q", "E", "H_b", "H_b_err",
-                                        "Gamma_b", "Gamma_b_err", "H_s", "H_s_err", "Gamma_s",
-                                        "Gamma_s_err", "Q_err", "E_err")}
-        raw = self.raw
-        out.update(
-            hops=jsonable(np.sum(raw["k1"] - raw["k0"], axis=0).astype(int)),
-            energy_start=jsonable(np.sum(raw["energy_start"])),
-            energy_end=jsonable(np.sum(raw["energy_end"])),
-            dissipated=jsonable(np.sum(raw["dissipated"])),
-            max_energy_rise=jsonable(np.sum(np.maximum(raw["max_energy_rise"], 0.0))),
-            steps=int(np.max(raw["steps"])),
-            sub_steps=int(np.sum(raw["n_iter"])),
-            crossings=int(np.sum(raw["n_hops"])),
-            catches=int(np.sum(raw["n_catches"])),
-            slips=int(np.sum(raw["n_slips"])),
-            error_source=s["error_source"],
-            wall_s=self.wall_s, compile_s=self.compile_s)
-        out.update({k: jsonable(v) for k, v in self.params.items()})
-        out.update({k: jsonable(v) for k, v in self.run.items()})
-        return out
-
 
 
 
@@ -220,21 +220,32 @@ def batch_axes(params: Params):
     return jax.tree_util.tree_map(lambda x: 0 if jnp.ndim(x) else None, params)
 
 
+def traced_params(params: Params) -> Params:
+    """``params`` with every float leaf a JAX array: under ``eqx.filter_jit`` a Python float
+    would be static (one compilation per angle)."""
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, default_dtype()), params)
+
+
 def split_run(run: RunSpec):
     """(what fixes the compiled code, what is a traced value): changing the seed, a duration,
-    dt, v_catch or omega0 does not recompile."""
-    static = (run.start, run.method, run.model, run.chunk, run.batching)
-    dyn = tuple(jnp.asarray(x, default_dtype()) for x in (run.dt, run.v_catch, run.omega0,
-                                                    run.theta_catch))
-    return static, dyn
+    dt, omega0 or an integrator's tolerances (v_catch, theta_catch) does not recompile.
+
+    Returns:
+        (static, dyn): a hashable tuple, and (dt, omega0, integrator) with every float leaf a
+        JAX array (the integrator's static fields stay static under ``eqx.filter_jit``).
+    """
+    static = (run.start, run.model, run.chunk, run.batching)
+    as_array = lambda x: jnp.asarray(x, default_dtype())
+    integ = jax.tree_util.tree_map(as_array, run.integrator)
+    return static, (as_array(run.dt), as_array(run.omega0), integ)
 
 
 def traced_run(static, dyn) -> RunSpec:
-    start, method, model_, chunk, batching = static
-    dt, v_catch, omega0, theta_catch = dyn
-    return RunSpec(dt=dt, v_catch=v_catch, omega0=omega0, theta_catch=theta_catch,
-                   start=start, method=method,
-                   model=model_, chunk=chunk, batching=batching)
+    """The ``RunSpec`` of ``split_run``'s parts, inside a traced function."""
+    start, model_, chunk, batching = static
+    dt, omega0, integ = dyn
+    return RunSpec(dt=dt, omega0=omega0, start=start, method=integ, model=model_, chunk=chunk,
+                   batching=batching)
 
 
 def over_batch(fn, params: Params, xs, layout: str):
@@ -252,8 +263,7 @@ def start_batch(params: Params, keys, static, dyn):
     run = traced_run(static, dyn)
 
     def one(p, key):
-        sys = make_system(p, trap=run.model == "trap", dtype=default_dtype())
-        return start(sys, key, run, "lax")
+        return start(system_of(p, run), key, run)
     return jax.vmap(one, in_axes=(batch_axes(params), 0))(params, keys)
 
 
@@ -262,8 +272,7 @@ def advance_batch(params: Params, carry: Carry, n_steps, static, dyn):
     run = traced_run(static, dyn)
 
     def one(p, c):
-        sys = make_system(p, trap=run.model == "trap", dtype=default_dtype())
-        return advance(sys, c, n_steps, run, "lax")
+        return advance(system_of(p, run), c, n_steps, run)
     return over_batch(one, params, carry, run.batch_layout)
 
 
@@ -290,7 +299,8 @@ def batch_settings(params: Params, run: RunSpec, A: int, R: int, n_tr: int, leng
     """What fixes a batch's numbers (a checkpoint must carry the same): every parameter set,
     the replicas and seed, dt, the durations in steps, the method, layout and precision."""
     return dict(kind="granjax.run_batch", params=[param_echo(params, a) for a in range(A)],
-                replicas=R, run=run_echo(run) | dict(chunk=run.chunk), transient_steps=n_tr,
+                replicas=R, run=run_echo(run) | dict(chunk=run.chunk),
+                integrator=run.integrator.settings(), transient_steps=n_tr,
                 batch_steps=list(lengths), dtype=str(np.dtype(default_dtype())))
 
 
@@ -407,7 +417,7 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
         bar.close()
     wall_s = time.perf_counter() - t0
     carry = host_rows(carry, n)
-    raw = outputs(None, carry, e0, np.stack(marks, axis=1), k0)
+    raw = outputs(run, carry, e0, np.stack(marks, axis=1), k0)
     raw = {k: np.asarray(v).reshape((A, R) + np.shape(v)[1:]) for k, v in raw.items()}
     raise_if_bad(carry, A, R, params, run, partial=False)
     return raw, wall_s, compile_s
@@ -427,7 +437,7 @@ def raise_if_bad(carry: Carry, A, R, params, run: RunSpec, partial: bool):
                 f"non-finite or |theta'| dt exceeded phi_s (dt = {run.dt:g}). Use a smaller --dt.")
         raise SimulationError(
             f"the run at phi = {phi_a:g} deg (replica {r}) stalled near t = {t:g}: more than "
-            f"{stickslip.MAX_ITER_PER_STEP} events per step. Use a smaller --dt, or a larger --v-catch / --theta-catch.")
+            f"{events.MAX_ITER_PER_STEP} events per step. Use a smaller --dt, or a larger --v-catch / --theta-catch.")
 
 
 def param_echo(params: Params, a: int | None = None) -> dict:
@@ -438,10 +448,14 @@ def param_echo(params: Params, a: int | None = None) -> dict:
 
 
 def run_echo(run: RunSpec) -> dict:
+    """The run's settings as they were used (durations rounded to whole steps; the method by
+    name, with the tolerances its integrator used), for the JSON and checkpoints."""
+    integ = run.integrator
     return dict(dt=run.dt, t_transient=run.n_steps(run.t_transient) * run.dt,
                 t_average=run.n_steps(run.t_average) * run.dt, start=run.start, seed=run.seed,
-                replicas=run.replicas, method=run.method, model=run.model, v_catch=run.v_catch,
-                theta_catch=run.theta_catch,
+                replicas=run.replicas, method=integ.name, model=run.model,
+                v_catch=float(getattr(integ, "v_catch", run.v_catch)),
+                theta_catch=float(getattr(integ, "theta_catch", run.theta_catch)),
                 omega0=run.omega0, batches=len(batch_lengths(run)), batching=run.batch_layout)
 
 
@@ -454,10 +468,23 @@ def simulate(params: Params, run: RunSpec | None = None, *, progress: bool | Non
              devices=None, checkpoint=None) -> Result:
     """Simulate one parameter set (``run.replicas`` replicas, one compilation).
 
-    ``params`` in radians (``Params.from_degrees`` at the edge). Returns a ``Result`` whose
-    ``stats`` hold v_mean (bottom layer first, (g d)^1/2), Q, E, H_b, Gamma_b, H_s, Gamma_s
-    with standard errors, and whose ``to_json()`` is the CLI's object. ``devices``,
-    ``checkpoint``: as ``run_batch`` (replicas split over devices; resumable)."""
+    Args:
+        params: one parameter set, angles in radians (``Params.from_degrees`` at the edge).
+        run: how to run (``RunSpec``; default ``RunSpec()``). Times in (d/g)^1/2.
+        progress: draw a progress bar on stderr (default: on a terminal, for long runs).
+        devices: ``None`` (one device), ``"all"`` or a count: the replicas split over them
+            (``run_batch``).
+        checkpoint: a folder: resumable (``run_batch``).
+
+    Returns:
+        ``Result``: a mapping of the statistics: ``v_mean`` (N,) mean velocity per layer,
+        bottom first, (g d)^1/2; ``Q``, ``E``, ``H_b``, ``Gamma_b``, ``H_s``, ``Gamma_s`` with
+        ``*_err`` standard errors; ``to_json()`` is the CLI's object.
+
+    Raises:
+        ValueError: bad input (one line naming the parameter); ``SimulationError``: a run
+        blew up or stalled (never returned as NaN).
+    """
     run = run or RunSpec()
     if np.ndim(params.phi) != 0:
         raise ValueError("simulate takes one parameter set; use sweep for several angles")
@@ -471,11 +498,19 @@ def simulate(params: Params, run: RunSpec | None = None, *, progress: bool | Non
 
 def sweep(params: Params, phis_deg, run: RunSpec | None = None, *, progress: bool | None = None,
           devices=None, checkpoint=None):
-    """Simulate ``params`` at each angle of ``phis_deg`` (degrees) as one compiled batch.
+    """Simulate ``params`` at each angle of ``phis_deg`` as one compiled batch.
 
-    ``devices`` (``"all"``, a count, devices): the angles x replicas split over them;
-    ``checkpoint`` (a folder): resumable, see ``run_batch``.
-    Returns (list of ``Result``, wall_s, compile_s)."""
+    Args:
+        params: the other parameters (radians; its ``phi`` is replaced by each angle).
+        phis_deg: the incline angles, degrees (any shape; flattened).
+        run: how to run (``RunSpec``); ``run.replicas`` replicas per angle.
+        progress, devices, checkpoint: as ``simulate`` (the angles x replicas split over the
+            devices).
+
+    Returns:
+        ``SweepResult``: a named tuple ``(results, wall_s, compile_s)`` with one ``Result`` per
+        angle, in the order given.
+    """
     run = run or RunSpec()
     phis = np.asarray(phis_deg, dtype=float).ravel()
     if phis.size == 0:
@@ -490,4 +525,4 @@ def sweep(params: Params, phis_deg, run: RunSpec | None = None, *, progress: boo
         raw_a = {k: v[a] for k, v in raw.items()}
         results.append(Result(params=param_echo(batched, a), run=run_echo(run),
                               stats=stats_of(raw_a, run), raw=raw_a, wall_s=wall, compile_s=comp))
-    return results, wall, comp
+    return SweepResult(results, wall, comp)

@@ -19,17 +19,13 @@ import equinox as eqx
 import jax
 import numpy as np
 
+from .integrators.base import AbstractIntegrator, from_method
+from .integrators.events import THETA_CATCH, V_CATCH
+from .integrators.stability import dt_stability_limit, imex_stability_limit
+
 __all__ = ["Params", "RunSpec", "REFERENCE", "validate_finite", "dt_stability_limit",
            "imex_stability_limit", "V_CATCH", "THETA_CATCH"]
 
-V_CATCH = 1e-3
-"""Default catch velocity (rad per time unit) of the event-located integrators: a layer
-reaching its trap point with |theta'| <= V_CATCH comes to rest there."""
-
-THETA_CATCH = 1e-3
-"""Default catch excursion (rad, 0.07 % of a cell at phi_s = 40 deg): a layer reaching its trap
-point that the force beyond the kink turns back within theta'^2 / (2 |theta''|) <= THETA_CATCH
-comes to rest there."""
 
 
 def _concrete(x) -> bool:
@@ -130,41 +126,9 @@ REFERENCE = dict(N=50, phi=24.0, phi_s=40.0, rho=1.0, J=0.5)
 """The paper's reference case (angles in degrees)."""
 
 
-def dt_stability_limit(params: Params, omega_scale: float = 1.0) -> float:
-    """Estimated largest stable fixed step (time units) of explicit RK4 for Eq. (7).
-
-    Two limits, from the linearisation of K theta'' = W g: the trap oscillations
-    (eigenvalues +-i sqrt(lambda), lambda <= lambda_max of K^-1 W; RK4 is stable on the
-    imaginary axis up to |h omega| < 2.83) and the quadratic friction (real eigenvalue
-    -2 rho |theta'| lambda; RK4 is stable on the real axis up to 2.78). ``omega_scale`` is the
-    largest |theta'| expected (rad per time unit); the averaged model's terminal rate is used
-    when it is larger. Concrete parameters only.
-    """
-    from .model import lambda_max  # local import: model imports params
-
-    lam = float(lambda_max(params.N, float(params.J)))
-    rho = float(params.rho)
-    phi, phi_s = float(params.phi), float(params.phi_s)
-    w_avg = math.sqrt(max(math.sin(phi_s) * abs(math.sin(phi)) / phi_s, 0.0) / rho) if rho > 0 else 0.0
-    w = max(omega_scale, w_avg)
-    limit = 2.83 / math.sqrt(lam)
-    if rho > 0:
-        limit = min(limit, 2.78 / (2.0 * rho * w * lam))
-    return limit
-
-
-def imex_stability_limit(params: Params) -> float:
-    """Estimated largest stable step of ``granjax.imex`` (friction implicit): 1.2 / sqrt(lambda_max)
-    of K^-1 W, below the 1.52-1.72 / sqrt(lambda_max) measured from a flowing start at 24 deg for
-    N = 50-1000 (``python -m benchmarks.implicit``; the driver's |theta'| dt <= phi_s check
-    still applies). Concrete parameters only."""
-    from .model import lambda_max  # local import: model imports params
-
-    return 1.2 / math.sqrt(float(lambda_max(params.N, float(params.J))))
 
 
 Start = Literal["random", "rest"]
-Method = Literal["stickslip", "naive", "imex"]
 Model = Literal["trap", "averaged"]
 
 
@@ -179,11 +143,14 @@ class RunSpec(eqx.Module):
             ``"rest"`` (every layer in its trap, zero velocity).
         seed: integer seed of the random start (replica r uses ``fold_in(seed, r)``).
         replicas: number of independent replicas (>= 1).
-        method: ``"stickslip"`` (default, accurate: located crossings, held traps), ``"imex"``
-            (``granjax.imex``: the friction linearly implicit, angles wrapped like naive; no
-            friction step limit, second order between crossings, for large N at a looser
-            accuracy: ``docs/benchmarks/implicit.md``) or ``"naive"``
-            (diffrax fixed-step RK4, angles wrapped after each step).
+        method: the integrator: a name of ``granjax.integrators.METHODS`` or an integrator
+            object. ``"stickslip"`` (default, ``granjax.StickSlip``: accurate, located
+            crossings, held traps), ``"imex"`` (``granjax.IMEX``: the friction linearly
+            implicit, angles wrapped like naive; no friction step limit, second order between
+            crossings, for large N at a looser accuracy: ``docs/benchmarks/implicit.md``) or
+            ``"naive"`` (``granjax.NaiveRK4``: diffrax fixed-step RK4, angles wrapped after each
+            step). A name is mapped to its object with ``v_catch`` and ``theta_catch`` below;
+            an object carries its own tolerances (then leave those two at their defaults).
         model: ``"trap"`` (Eq. (7)) or ``"averaged"`` (sin(theta - phi) replaced by its mean over
             a cell: no traps; the paper's conclusion).
         omega0: scale of the random initial angular velocities, rad per time unit.
@@ -209,7 +176,7 @@ class RunSpec(eqx.Module):
     start: str = "random"
     seed: int = 0
     replicas: int = 1
-    method: str = "stickslip"
+    method: str | AbstractIntegrator = "stickslip"
     model: str = "trap"
     omega0: float = 1.0
     v_catch: float = V_CATCH
@@ -227,8 +194,13 @@ class RunSpec(eqx.Module):
         validate_finite("theta_catch", self.theta_catch, 0.0, 1.0)
         if self.start not in ("random", "rest"):
             raise ValueError(f"start = {self.start!r} must be one of 'random', 'rest'")
-        if self.method not in ("stickslip", "naive", "imex"):
-            raise ValueError(f"method = {self.method!r} must be one of 'stickslip', 'naive', 'imex'")
+        from_method(self.method)  # a known name or an integrator object (else it raises)
+        if isinstance(self.method, AbstractIntegrator) and _concrete(self.v_catch) \
+                and _concrete(self.theta_catch) \
+                and (self.v_catch != V_CATCH or self.theta_catch != THETA_CATCH):
+            raise ValueError("v_catch/theta_catch are given twice: with an integrator object as "
+                             "method, set the tolerances on the object (e.g. granjax.StickSlip("
+                             "v_catch=...)) and leave RunSpec's at their defaults")
         if self.batching not in ("auto", "vmap", "map"):
             raise ValueError(f"batching = {self.batching!r} must be one of 'auto', 'vmap', 'map'")
         if self.model not in ("trap", "averaged"):
@@ -248,11 +220,23 @@ class RunSpec(eqx.Module):
                              f"allowed: 0 (no window) or a window of at least one step (>= {self.dt:g})")
 
     @property
+    def integrator(self) -> AbstractIntegrator:
+        """The integrator object of ``method`` (a name is built with ``v_catch`` and
+        ``theta_catch``)."""
+        return from_method(self.method, v_catch=self.v_catch, theta_catch=self.theta_catch)
+
+    @property
+    def method_name(self) -> str:
+        """The integrator's name (``"stickslip"``, ``"naive"``, ``"imex"``): what the JSON
+        records as ``method``."""
+        return self.integrator.name
+
+    @property
     def batch_layout(self) -> str:
-        """``batching`` with ``"auto"`` resolved: ``"map"`` or ``"vmap"``."""
+        """``batching`` with ``"auto"`` resolved by the integrator: ``"map"`` or ``"vmap"``."""
         if self.batching != "auto":
             return self.batching
-        return "map" if self.method == "stickslip" else "vmap"
+        return self.integrator.default_layout
 
     def n_steps(self, duration: float) -> int:
         """Number of dt steps in ``duration`` (rounded to the nearest whole step)."""
@@ -261,8 +245,7 @@ class RunSpec(eqx.Module):
     def check_stable(self, params: Params) -> None:
         """Raise ``ValueError`` when dt exceeds the estimated stability limit of the method
         (RK4's for stickslip and naive, ``imex_stability_limit`` for imex)."""
-        lim = (imex_stability_limit(params) if self.method == "imex"
-               else dt_stability_limit(params, self.omega0))
+        lim = self.integrator.stability_limit(params, self.omega0)
         if self.dt > lim:
             raise ValueError(
                 f"dt = {self.dt:g} is above the estimated stability limit {lim:.4g} for N = {params.N}, "

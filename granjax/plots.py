@@ -4,12 +4,24 @@ from __future__ import annotations
 
 import numpy as np
 
+from .fits import divergence_model
+
 __all__ = ["plot_profile", "plot_sweep", "draw_figure", "FIGURE_DRAWERS"]
 
 
 def plot_profile(result, ax=None, label=None):
     """Mean downhill velocity v_n ((g d)^1/2) against the layer index n (1 = bottom), with
-    standard-error bars: the paper's Fig. 3 (right) / Fig. 4 view."""
+    standard-error bars: the paper's Fig. 3 (right) / Fig. 4 view.
+
+    Args:
+        result: a ``granjax.Result`` (``result["v_mean"]``, ``result["v_mean_err"]``: (N,),
+            ``result.params["phi"]`` in deg).
+        ax: matplotlib axes (default: the current pyplot axes).
+        label: legend label (default ``phi = ... deg``).
+
+    Returns:
+        the axes drawn on.
+    """
     import matplotlib.pyplot as plt
 
     ax = ax or plt.gca()
@@ -26,7 +38,16 @@ def plot_profile(result, ax=None, label=None):
 
 
 def plot_sweep(results, keys=("H_b", "H_s"), ax=None):
-    """Flow depths (or any scalar measures) against phi (degrees), with error bars."""
+    """Flow depths (or any scalar measures) against phi (degrees), with error bars.
+
+    Args:
+        results: sequence of ``granjax.Result`` (one per angle; ``r.params["phi"]`` in deg).
+        keys: the scalar measures to draw (``r[k]``, errors ``r.stats[k + "_err"]``).
+        ax: matplotlib axes (default: the current pyplot axes).
+
+    Returns:
+        the axes drawn on.
+    """
     import matplotlib.pyplot as plt
 
     ax = ax or plt.gca()
@@ -82,8 +103,17 @@ def _err(e):
 
 
 def draw_figure(name: str, arrays: dict, meta: dict, path) -> None:
-    """Draw figure ``name`` from its data arrays and meta (as written by granjax.reproduce)
-    and save it as a PNG at ``path``."""
+    """Draw figure ``name`` from its data arrays and meta and save it as a PNG.
+
+    Args:
+        name: the figure (a key of ``FIGURE_DRAWERS``: ``fig3`` ... ``full_compare``).
+        arrays: its data.npz arrays (``granjax.figdata.load_figure``).
+        meta: its meta.json dict (title, mode, settings, numbers).
+        path: the PNG to write (110 dpi).
+
+    Raises:
+        ValueError: no drawer for ``name``.
+    """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     if name not in FIGURE_DRAWERS:
@@ -238,11 +268,8 @@ def _fig7(a, meta):
 
 
 def _sets_fig(a, meta, labels):
-    from .reproduce.fits import divergence_model
-
     fig, ax = _new()
     ax = ax[0][0]
-    nums = meta.get("numbers", {})
     for i, name in enumerate(np.asarray(a["sets"]).tolist()):
         p, H, e = a[f"{name}_phis"], a[f"{name}_H_b"], _err(a[f"{name}_H_b_err"])
         c = f"C{i}"
@@ -360,8 +387,6 @@ def _full_compare(a, meta):
     """Full model (Eqs. 3-6) vs Eq. (7): N = 1 exactly (velocity, effective rho), then per N the
     flow depth along the descending staircase (error bars: replicas; shaded: the phi_d bracket
     of the full model; markers on H_b = N/2: phi_c) and velocity profiles at a few angles."""
-    from .reproduce.fits import divergence_model
-
     nums = meta.get("numbers", {})
     one = nums.get("one_grain", {})
     piles = nums.get("piles", {})

@@ -10,6 +10,7 @@ import functools
 import math
 import platform
 import subprocess
+import tomllib
 from importlib import metadata
 from pathlib import Path
 
@@ -22,12 +23,19 @@ PACKAGES = ("granjax", "jax", "jaxlib", "numpy", "equinox", "diffrax", "matplotl
 
 
 def granjax_version() -> str:
-    """The installed distribution's version (``importlib.metadata``), or ``"0+unknown"`` for a
-    source tree that was never installed."""
+    """The installed distribution's version (``importlib.metadata``); for a source tree that
+    was never installed, its ``pyproject.toml``'s; else ``"unknown"``."""
     try:
         return metadata.version("granjax")
     except metadata.PackageNotFoundError:
-        return "0+unknown"
+        pass
+    try:
+        data = tomllib.loads((Path(__file__).resolve().parents[1] / "pyproject.toml").read_text())
+        if data.get("project", {}).get("name") == "granjax":
+            return str(data["project"]["version"])
+    except (OSError, ValueError, KeyError):
+        pass
+    return "unknown"
 
 
 def versions() -> dict:

@@ -14,8 +14,8 @@ T_c = chunk * dt) runs at phi_j = phi_0 + phi' (j + 1/2) T_c, so at every chunk'
 angle is exactly phi_0 + phi' t and it never differs from that line by more than
 |phi'| T_c / 2 (5e-6 rad for the paper's rate with the default T_c = 1). Only the
 phi-dependent fields of the ``System`` (phi and the trap bounds) are rebuilt per chunk; the
-integrator (``granjax.stickslip``) is used unchanged: before each chunk the held set is
-settled again under the new bounds (``stickslip.settle``), so a held layer whose trap no
+integrator (``granjax.integrators``) is used unchanged: before each chunk the held set is
+settled again under the new bounds (``AbstractIntegrator.after_angle_change``), so a held layer whose trap no
 longer holds it slips.
 
 A run with phi' = 0 is a steady run at a fixed angle (``steady``): the engine of
@@ -44,15 +44,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import checkpoint, model
-from .integrators import stickslip
-from . import drivers
-from .drivers import (SimulationError, Carry, advance_chunk, default_dtype, raise_if_bad,
-                      split_run, traced_run)
+from . import checkpoint, drivers, model
+from .drivers import (
+    Carry,
+    advance_chunk,
+    default_dtype,
+    raise_if_bad,
+    split_run,
+    traced_params,
+    traced_run,
+)
 from .observables import flow_measures, summarize
-from .progress import Progress
 from .params import Params, RunSpec, validate_finite
-from .system import System, make_system
+from .progress import Progress
+from .results import RampResult
+from .system import System
 
 __all__ = ["with_angle", "chunk_angles", "start", "advance_windows", "steady", "steady_point",
            "ramp", "RAD_PER_DEG", "PAPER_RATE"]
@@ -80,8 +86,8 @@ def chunk_angles(phi0, rate, chunk_time, j):
 @eqx.filter_jit
 def _start_one(params: Params, key, static, dyn) -> Carry:
     run = traced_run(static, dyn)
-    sys = make_system(params, trap=run.model == "trap", dtype=default_dtype())
-    return drivers.start(sys, key, run, "lax")
+    sys = drivers.system_of(params, run)
+    return drivers.start(sys, key, run)
 
 
 @eqx.filter_jit
@@ -91,18 +97,18 @@ def _windows(params: Params, carry: Carry, j0, phi0, rate, n_chunks, static, dyn
     recompilation for other lengths). Returns the carry, the next chunk index and one record
     per window."""
     run = traced_run(static, dyn)
-    sys0 = make_system(params, trap=run.model == "trap", dtype=default_dtype())
+    sys0 = drivers.system_of(params, run)
     dtype = default_dtype()
     T_c = run.chunk * run.dt
+    integ = run.integrator
 
     def chunk(_, acc):
         c, j, s_phi, s_held, s_ke = acc
         phi = chunk_angles(phi0, rate, T_c, j.astype(dtype))
         sys = with_angle(sys0, phi)
-        st = stickslip.settle(sys, c.st, "lax") if run.method == "stickslip" else c.st
-        c = Carry(st=st, e_prev=sys.energy(st.theta, st.omega, st.k), max_rise=c.max_rise,
-                   bad=c.bad)
-        c = advance_chunk(sys, c, run.chunk, run, "lax")
+        st = integ.after_angle_change(sys, c.st)
+        c = Carry(st=st, e_prev=integ.energy(sys, st), max_rise=c.max_rise, bad=c.bad)
+        c = advance_chunk(sys, c, run.chunk, run)
         return (c, j + 1, s_phi + phi, s_held + c.st.held.astype(dtype),
                 s_ke + model.kinetic_energy(c.st.omega, sys.J))
 
@@ -124,12 +130,6 @@ def _windows(params: Params, carry: Carry, j0, phi0, rate, n_chunks, static, dyn
 
 # ------------------------------------------------------------------------ the user's edge
 
-def _traced(params: Params) -> Params:
-    """Float leaves as arrays: under ``filter_jit`` a Python float would be static (one
-    compilation per angle)."""
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, default_dtype()), params)
-
-
 def _key(run: RunSpec, replica: int):
     return jax.random.fold_in(jax.random.PRNGKey(run.seed), replica)
 
@@ -146,7 +146,7 @@ def start(params: Params, run: RunSpec, replica: int = 0) -> Carry:
     if np.ndim(params.phi) != 0:
         raise ValueError("ramp runs take one parameter set (scalar phi)")
     static, dyn = split_run(run)
-    return _start_one(_traced(params), _key(run, replica), static, dyn)
+    return _start_one(traced_params(params), _key(run, replica), static, dyn)
 
 
 def advance_windows(params: Params, run: RunSpec, carry: Carry, *, n_windows: int,
@@ -163,7 +163,7 @@ def advance_windows(params: Params, run: RunSpec, carry: Carry, *, n_windows: in
     dt = jnp.asarray
     recs = []
     j = int(j0)
-    tp = _traced(params)
+    tp = traced_params(params)
     for _ in range(int(n_windows)):
         carry, jj, r = _windows(tp, carry, dt(j), dt(phi0, default_dtype()), dt(rate, default_dtype()),
                                 dt(int(window_chunks)), static, dyn, 1)
@@ -254,12 +254,13 @@ def _load_checkpoint(path: Path, template, settings: dict):
 def ramp(params: Params, run: RunSpec, *, phi_from_deg: float, phi_to_deg: float,
          rate: float = PAPER_RATE, window: float = 1000.0, t_prepare: float = 1000.0,
          replica: int = 0, checkpoint: str | os.PathLike | None = None, resume: bool = False,
-         progress: bool = False, label: str = "ramp") -> dict:
+         progress: bool = False, label: str = "ramp") -> RampResult:
     """Prepare a pile at ``phi_from_deg`` (``run.start``: random or rest) for ``t_prepare``,
     then change the angle at ``|rate|`` rad per time unit (the sign follows phi_to - phi_from)
     until ``phi_to_deg``, averaging over windows of ``window`` time units.
 
-    Returns numpy arrays, one entry per ramp window: ``phi_deg`` (mean angle), ``t`` (window
+    Returns a ``RampResult`` (a dict of numpy arrays), one entry per ramp window: ``phi_deg``
+    (mean angle), ``t`` (window
     midpoint time since the start of the ramp), ``v`` (N,) window-mean profile, ``H_b``,
     ``Gamma_b``, ``H_s``, ``Gamma_s``, ``Q``, ``E`` (Eq. (8) of that profile), ``hops`` (N,),
     ``held_frac`` (N,), ``ke``, and the echo of the settings; ``wall_s``. The state is not
@@ -281,7 +282,7 @@ def ramp(params: Params, run: RunSpec, *, phi_from_deg: float, phi_to_deg: float
     settings = dict(N=params.N, phi_s=float(params.phi_s), rho=float(params.rho), J=float(params.J),
                     phi_from_deg=phi_from_deg, phi_to_deg=phi_to_deg, rate=rate_s,
                     window_chunks=w_chunks, prepare_chunks=n_prep, replica=replica,
-                    run=dict(dt=run.dt, start=run.start, seed=run.seed, method=run.method,
+                    run=dict(dt=run.dt, start=run.start, seed=run.seed, method=run.method_name,
                              model=run.model, chunk=run.chunk, v_catch=run.v_catch,
                              theta_catch=run.theta_catch, omega0=run.omega0))
     bar = Progress((n_prep + n_win * w_chunks) * run.chunk, label, progress)
@@ -317,4 +318,4 @@ def ramp(params: Params, run: RunSpec, *, phi_from_deg: float, phi_to_deg: float
                rate=rate_s, window=w_chunks * T_c, t_prepare=n_prep * T_c,
                wall_s=time.perf_counter() - t_start)
     out.update({k: np.asarray(val) for k, val in meas.items()})
-    return out
+    return RampResult(out)

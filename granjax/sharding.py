@@ -35,7 +35,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 __all__ = ["AXIS", "device_list", "make_mesh", "request_devices", "padded_size", "pad_rows",
            "put", "to_host", "over_devices", "is_main_process"]
@@ -44,12 +45,14 @@ AXIS = "runs"
 _FLAG = "--xla_force_host_platform_device_count"
 
 
-def _initialised() -> bool:
+def _ask_cpu_devices(n: int) -> bool:
+    """Ask JAX for ``n`` CPU devices through its public ``jax_num_cpu_devices`` option; False
+    when that is too late (JAX refuses it once its backends are initialised)."""
     try:
-        from jax._src import xla_bridge
-        return bool(xla_bridge.backends_are_initialized())
-    except (ImportError, AttributeError):  # pragma: no cover - private API moved: assume yes
-        return True
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError:
+        return False
+    return True
 
 
 def parse_devices(value) -> int | str | None:
@@ -68,16 +71,14 @@ def parse_devices(value) -> int | str | None:
 
 def request_devices(value) -> None:
     """Make ``value`` devices (``"all"``, an int, ``None``) available, for a CLI process: when
-    JAX has not initialised yet, asks for ``n`` CPU devices through ``XLA_FLAGS`` (unless
+    JAX has not initialised yet, asks for ``n`` CPU devices (``jax_num_cpu_devices``; unless
     XLA_FLAGS already sets a count; GPUs are not affected). When JAX is already running with
     fewer devices, raises ``ValueError`` saying to set XLA_FLAGS before starting Python."""
     n = parse_devices(value)
     if not isinstance(n, int) or n == 1:
         return
-    if not _initialised():
-        flags = os.environ.get("XLA_FLAGS", "")
-        if _FLAG not in flags:
-            os.environ["XLA_FLAGS"] = f"{flags} {_FLAG}={n}".strip()
+    if _FLAG not in os.environ.get("XLA_FLAGS", ""):
+        _ask_cpu_devices(n)
     have = len(jax.devices())
     if have < n:
         set_by = re.search(_FLAG + r"=(\d+)", os.environ.get("XLA_FLAGS", ""))
@@ -190,52 +191,3 @@ def over_devices(fn, mesh: Mesh | None, params, xs, *shared):
         shape = (first.shape[0] * mesh.size,) + first.shape[1:]
         leaves.append(jax.make_array_from_single_device_arrays(shape, sh, [o[0][i] for o in outs]))
     return outs[0][1].unflatten(leaves)
-
-
-def _check(argv=None) -> list[dict]:
-    """``python -m granjax.sharding [--N 20] [--replicas 8] [--t 800] [--devices none,1,2,4]``:
-    one sweep (phi = 24 deg) per device count, best of ``--repeat`` integration wall times,
-    CPU time / wall, load average, and how far each run's final angles lie from the first
-    configuration's (0.0: bit-identical). Prints one JSON line per configuration. On CPU start
-    it with ``XLA_FLAGS=--xla_force_host_platform_device_count=4``."""
-    import argparse
-    import json
-    import resource
-
-    ap = argparse.ArgumentParser(prog="python -m granjax.sharding")
-    ap.add_argument("--N", type=int, default=20)
-    ap.add_argument("--replicas", type=int, default=8)
-    ap.add_argument("--t", type=float, default=800.0, help="averaging time (transient: t/10)")
-    ap.add_argument("--devices", default="none,1,2,4")
-    ap.add_argument("--repeat", type=int, default=3)
-    a = ap.parse_args(argv)
-    jax.config.update("jax_enable_x64", True)
-    from . import drivers
-    from .params import Params, RunSpec
-
-    p = Params.from_degrees(N=a.N, phi=24.0)
-    run = RunSpec(dt=0.01, t_transient=a.t / 10, t_average=a.t, replicas=a.replicas, batches=4)
-    cpu = lambda: sum(resource.getrusage(resource.RUSAGE_SELF)[:2])
-    rows, seen = [], {}
-    for d in a.devices.split(","):
-        dev = None if d == "none" else parse_devices(d)
-        best = None
-        for i in range(a.repeat):  # the first call compiles: its CPU time is not counted
-            c0 = cpu()
-            res, wall, comp = drivers.sweep(p, [24.0], run, devices=dev)
-            if (i > 0 or a.repeat == 1) and (best is None or wall < best[0]):
-                best = (wall, (cpu() - c0) / wall)
-        theta, H = res[0].raw["theta"], res[0].stats
-        ref = next(iter(seen.values()), theta)
-        rows.append(dict(devices=d, wall_s=round(best[0], 3), cpu_over_wall=round(best[1], 2),
-                         load=round(os.getloadavg()[0], 2),
-                         max_dtheta=[float(x) for x in np.max(np.abs(theta - ref), axis=1)],
-                         identical_to=[k for k, v in seen.items() if np.array_equal(v, theta)],
-                         H_b=round(float(H["H_b"]), 4), H_b_err=round(float(H["H_b_err"]), 4)))
-        seen[d] = theta
-        print(json.dumps(rows[-1]), flush=True)
-    return rows
-
-
-if __name__ == "__main__":
-    _check()

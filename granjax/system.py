@@ -12,7 +12,6 @@ import jax.numpy as jnp
 from jax import lax
 
 from . import model
-from .params import Params
 
 __all__ = ["System", "PileState", "make_system", "constrained_inverse", "spd_inverse",
            "chain_solve", "chain_solve_tridiagonal", "ChainInverse", "STRUCTURED_MIN_N"]
@@ -28,7 +27,7 @@ class System(eqx.Module):
     rho: jax.Array
     J: jax.Array
     K: jax.Array  # (N, N) inertia of Eq. (7) times W
-    Kinv: jax.Array  # K^-1: the dense matrix, or ChainInverse (an O(N) operator) for N >= STRUCTURED_MIN_N; use as Kinv @ v
+    Kinv: jax.Array  # K^-1: dense, or ChainInverse (O(N)) for N >= STRUCTURED_MIN_N; use as Kinv @ v
     W: jax.Array  # (N,) N + 1 - n
     lower: jax.Array  # -sin(phi_s + phi)
     upper: jax.Array  # sin(phi_s - phi)
@@ -52,11 +51,11 @@ instead of the dense matrix (O(N^2)): measured by ``python -m benchmarks scaling
 step, 2-core CPU, load ~2: the structured solve is 1.8x faster for one pile at N = 500 and 5.2x
 at N = 1000; for a vmapped batch of 16 the dense matrix-matrix product is as fast at N = 1000
 (0.9x) and faster below; for one pile the dense product is faster below N = 500, e.g. 2.3x at
-N = 200). Only ``Kinv @ v`` products use it (``granjax.naive``);
+N = 200). Only ``Kinv @ v`` products use it (``granjax.integrators.naive``);
 the stick-slip method uses the constrained inverse P."""
 
 
-def make_system(params: Params, trap: bool = True, dtype=None, solve: str = "auto") -> System:
+def make_system(params, trap: bool = True, dtype=None, solve: str = "auto") -> System:
     """The derived constants of ``params`` (built inside ``jit``, so gradients flow).
 
     ``solve``: how ``System.Kinv`` applies K^-1: ``"dense"`` (the N x N inverse),
@@ -166,7 +165,7 @@ def chain_solve(b: jax.Array, J) -> jax.Array:
 class ChainInverse(eqx.Module):
     """K^-1 as an operator: ``op @ b`` is ``chain_solve(b, J)`` (O(N) per vector, no N x N
     matrix). A drop-in for the dense ``System.Kinv`` where only products ``Kinv @ v`` are
-    taken (``granjax.naive``); ``dense()`` builds the matrix (for checks)."""
+    taken (``granjax.integrators.naive``); ``dense()`` builds the matrix (for checks)."""
 
     N: int = eqx.field(static=True)
     J: jax.Array

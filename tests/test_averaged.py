@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from granjax import exact, model
-from granjax.params import Params, RunSpec
 from granjax.drivers import simulate
+from granjax.params import Params, RunSpec
 
 
 @pytest.mark.parametrize("N, phi_deg", [(1, 24.0), (10, 20.0), (50, 24.0)])

@@ -9,11 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from benchmarks.speed import numba_ref
+from benchmarks.speed.throughput import jax_naive_fn, naive_state, random_start
 from granjax import Params, model
 from granjax.system import ChainInverse, chain_solve, make_system
-
-from benchmarks import numba_ref
-from benchmarks.throughput import jax_naive_fn, naive_state, random_start
 
 needs_numba = pytest.mark.skipif(not numba_ref.available(), reason="numba not installed")
 
@@ -93,7 +92,7 @@ def test_numba_naive_equals_jax():
 
 @needs_numba
 def test_quick_benchmarks_run(tmp_path):
-    from benchmarks import compile_time, scaling, throughput
+    from benchmarks.speed import compile_time, scaling, throughput
 
     r = throughput.run(True, str(tmp_path))
     assert all(x["numba_us_per_angle_step"] > 0 and x["jax_us_per_angle_step"] > 0 for x in r["naive"])

@@ -7,7 +7,7 @@ import math
 
 import pytest
 
-from benchmarks import lyapunov, stress, workprec
+from benchmarks.accuracy import lyapunov, stress, workprec
 
 
 @pytest.fixture(scope="module")

@@ -26,8 +26,8 @@ def test_a_stalled_run_stops_and_is_raised(monkeypatch):
     # the run must stop there (time not advanced past it), be flagged, and be raised.
     import jax
 
-    from granjax.integrators import stickslip
     from granjax.drivers import initial_state
+    from granjax.integrators import stickslip
     from granjax.system import make_system
 
     monkeypatch.setattr(stickslip, "MAX_ITER_PER_STEP", 0)

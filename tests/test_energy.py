@@ -4,11 +4,10 @@ The residual of the budget is the RK4 truncation error of the smooth pieces; the
 piece is the quadratic friction (rate 2 rho |theta'| lambda_max(K^-1 W) ~ 120 per time unit
 at N = 50 for |theta'| ~ 1), so N = 50 is checked at dt = 0.005 and N = 10 at dt = 0.01."""
 
-import numpy as np
 import pytest
 
-from granjax.params import Params, RunSpec
 from granjax.drivers import simulate
+from granjax.params import Params, RunSpec
 
 
 @pytest.mark.parametrize("N, phi, dt, t_avg", [(10, 30.0, 0.01, 200.0), (50, 24.0, 0.005, 40.0),

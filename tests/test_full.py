@@ -104,14 +104,14 @@ def test_energy_conserved_without_shocks_fourth_order():
     th = jax.random.uniform(k1, (5,), minval=-0.1, maxval=0.1)
     om = 0.1 * jax.random.normal(k2, (5,))
     st0 = full.init_state(sys, th, om, jnp.zeros(5, bool))
-    e0 = float(full._E(sys, st0.theta, st0.omega, st0.k))
+    e0 = float(full.system_energy(sys, st0.theta, st0.omega, st0.k))
     drifts = []
     for dt in (0.02, 0.01):
         st = _go(sys, st0, jnp.asarray(int(round(3.0 / dt))), jnp.asarray(dt), jnp.asarray(jnp.inf))
         assert int(st.n_shocks) == 0 and int(st.n_catches) == 0 and int(st.stalled) == 0
         assert float(jnp.abs(st.theta).max()) < sys.phi_s
         assert float(jnp.abs(st.theta).max()) > 1.0  # it did move: from 0.1 to > 1 rad
-        drifts.append(abs(float(full._E(sys, st.theta, st.omega, st.k)) - e0) / full.energy_scale(5))
+        drifts.append(abs(float(full.system_energy(sys, st.theta, st.omega, st.k)) - e0) / full.energy_scale(5))
     assert drifts[1] <= 1e-10, drifts
     assert drifts[0] / drifts[1] >= 10.0, drifts  # 4th order: 16
 
@@ -344,3 +344,22 @@ def test_cli_simulate_model_full_json(capsys):
     assert j["shock_dissipated"] >= 0
     assert j["max_energy_drift_between_shocks"] <= 1e-8
     assert cli.main(["sweep", "--model", "full", "--phi-range", "20", "22", "1"]) == 2
+
+
+def test_full_model_runs_on_the_shared_driver_and_resumes(tmp_path):
+    # the full model is an integrator of the shared driver: granjax.sweep with
+    # method=FullModel gives simulate_full's numbers, and a checkpoint resumes to them (N = 6,
+    # dt = 0.005, two piles: simulate_full reuses the compiled program of the CLI test above)
+    import granjax
+
+    p = Params.from_degrees(N=6, phi=24.0)
+    run = RunSpec(dt=0.005, t_transient=0.0, t_average=2.0, replicas=2)
+    res = full.simulate_full(p, run, checkpoint=tmp_path)
+    assert (tmp_path / "batch.npz").is_file()
+    again = full.simulate_full(p, run, checkpoint=tmp_path)  # resumed from the finished file
+    shared = granjax.sweep(p, [24.0], full.full_run(run))[0][0]  # the same program
+    assert isinstance(full.full_run(run).method, full.FullModel)
+    for k, v in res.raw.items():
+        assert np.array_equal(v, again.raw[k]), k
+        assert np.array_equal(v, shared.raw[k]), k
+    assert res.to_json()["shocks"] > 0

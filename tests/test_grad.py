@@ -198,13 +198,14 @@ def test_cli_grad_bad_input(capsys, extra, needle):
 
 
 def test_cli_windowed_without_its_module_exits_2(capsys, monkeypatch):
-    import sys
+    from granjax.sensitivity import shadowing
 
-    monkeypatch.setitem(sys.modules, "granjax.shadowing", None)  # import fails
+    monkeypatch.delattr(shadowing, "windowed_gradient")  # the estimator is not available
     rc = cli.main(["grad", "--N", "3", "--t-average", "10", "--method", "windowed", "--json"])
     out, err = capsys.readouterr()
     assert rc == 2 and out == ""
-    assert "windowed" in err and "granjax.shadowing" in err and len(err.strip().splitlines()) == 1
+    assert ("windowed" in err and "granjax.sensitivity.shadowing" in err
+            and len(err.strip().splitlines()) == 1)
 
 
 def test_cli_grad_of_a_pile_defaults_to_the_ensemble_finite_difference(capsys, monkeypatch):

@@ -7,11 +7,10 @@ import numpy as np
 import pytest
 from jax import lax
 
+from benchmarks.speed.throughput import naive_state
 from granjax import Params, dt_stability_limit, model
 from granjax.integrators import imex, naive
 from granjax.system import constrained_inverse, make_system
-
-from benchmarks.throughput import naive_state
 
 _imex = jax.jit(imex.advance)
 _naive = jax.jit(naive.advance)
@@ -133,8 +132,8 @@ def test_agrees_with_naive_at_small_dt():
 
 
 def test_benchmark_quick_smoke(tmp_path):
-    """``python -m benchmarks.implicit --quick`` runs and writes its page, raw numbers and plot."""
-    from benchmarks import implicit
+    """``python -m benchmarks.speed.implicit --quick`` runs and writes its page, raw numbers and plot."""
+    from benchmarks.speed import implicit
 
     res = implicit.run(True, str(tmp_path))
     for ext in ("md", "json", "png"):

@@ -30,8 +30,10 @@ def test_eq7_rows_are_M_times_weights():
     # M_{n,i} = [1 + (-1)^(i+n) J] [N + 1 - max(i, n)] / (N + 1 - n) (the paper's Eq. (7))
     N, J = 6, 0.5
     n = np.arange(1, N + 1)
-    M = (1 + (-1.0) ** (n[:, None] + n[None, :]) * J) * (N + 1 - np.maximum(n[:, None], n[None, :])) / (N + 1 - n)[:, None]
-    np.testing.assert_allclose(np.asarray(model.chain_matrix(N, J)), M * np.asarray(model.weights(N))[:, None], atol=1e-12)
+    M = ((1 + (-1.0) ** (n[:, None] + n[None, :]) * J) * (N + 1 - np.maximum(n[:, None], n[None, :]))
+         / (N + 1 - n)[:, None])
+    np.testing.assert_allclose(np.asarray(model.chain_matrix(N, J)), M * np.asarray(model.weights(N))[:, None],
+                               atol=1e-12)
 
 
 def test_energy_is_continuous_across_reindexing():

@@ -15,7 +15,6 @@ and checked for consistency on a small pile.
 """
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -130,7 +129,7 @@ def test_pile_consistency():
     dom = rng.standard_normal(8) * free
     V = np.zeros((2 + m, 16))
     V[2] = np.concatenate([dth, dom])
-    seg = lambda cc, Vv: nilss._pile_seg(P, cc, wrt, jnp.asarray(Vv), 4, 25, sh._dynamics(run))
+    seg = lambda cc, Vv: nilss._pile_seg(P, cc, wrt, jnp.asarray(Vv), 4, 25, sh.dynamics(run))
     out = seg(c, V)
     eps = 1e-6
     ends = []
@@ -146,11 +145,11 @@ def test_pile_consistency():
 
 
 def test_benchmark_quick_smoke(tmp_path):
-    """``python -m benchmarks.nilss --quick`` keeps working: it writes its page and JSON, and
-    the run is complete (a smoke run, not a measurement)."""
+    """``python -m benchmarks.studies.nilss --quick`` keeps working: it writes its page and JSON,
+    and the run is complete (a smoke run, not a measurement)."""
     import json
 
-    from benchmarks import nilss as bench
+    from benchmarks.studies import nilss as bench
 
     res = bench.run(True, str(tmp_path))
     assert res["partial"] is False and res["angles"] and res["lorenz"]

@@ -3,8 +3,8 @@
 import json
 from pathlib import Path
 
-import numpy as np
 import matplotlib
+import numpy as np
 import pytest
 
 matplotlib.use("Agg")

@@ -1,12 +1,12 @@
 """(c) One grain: the mean velocity against the exact periodic orbit, and the convergence
 order of the stick-slip method (4) against the naive fixed-step RK4 (about 1).
 
-Measured (python -m benchmarks.orbit): stick-slip 3.0e-11 at dt = 0.01, order 3.98;
+Measured (python -m benchmarks orbit): stick-slip 3.0e-11 at dt = 0.01, order 3.98;
 naive 4.5e-3 at dt = 0.01, order 0.91."""
 
 import pytest
 
-from granjax.verify import one_grain_orbit_errors
+from benchmarks.accuracy.orbit import one_grain_orbit_errors
 
 DTS = [0.04, 0.02, 0.01, 0.005]
 

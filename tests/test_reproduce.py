@@ -1,4 +1,5 @@
-"""The figure pipeline (granjax.reproduce, granjax.plots, `granjax reproduce` / `granjax plot`):
+"""The figure pipeline (granjax.reproduce, granjax.fits, granjax.figdata, granjax.plots,
+`granjax reproduce` / `granjax plot`):
 the guideline fit recovers known parameters, every figure is written with its data and JSON on
 tiny settings, `plot` redraws from the data alone, bad input exits 2.
 
@@ -21,8 +22,7 @@ import pytest  # noqa: E402
 
 from granjax import cli, ramp  # noqa: E402
 from granjax import reproduce as R  # noqa: E402
-from granjax.reproduce.fits import divergence_model, fit_divergence, fit_points  # noqa: E402
-
+from granjax.fits import divergence_model, fit_divergence, fit_points  # noqa: E402
 
 # ------------------------------------------------------------------ the fit of Figs. 9 and 10
 
@@ -161,9 +161,9 @@ def test_refit_rewrites_the_fits_from_the_data_without_simulating(tiny, monkeypa
     _, arrays, meta = R.load_figure(out / "fig9")
     assert "refit" in meta
     for name in np.asarray(arrays["sets"]).tolist():
-        use, fit = R._fit_set(arrays[f"{name}_phis"], arrays[f"{name}_H_b"],
-                              arrays[f"{name}_H_b_err"], arrays[f"{name}_flowing"],
-                              meta["settings"]["stage"]["N"])
+        use, fit = R.fit_set(arrays[f"{name}_phis"], arrays[f"{name}_H_b"],
+                             arrays[f"{name}_H_b_err"], arrays[f"{name}_flowing"],
+                             meta["settings"]["stage"]["N"])
         assert arrays[f"{name}_fit_used"].tolist() == use.tolist()
         assert (meta["numbers"][name]["fit"] is None) == (fit is None)
         if fit:

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from granjax.params import Params, RunSpec
 from granjax.drivers import sweep
+from granjax.params import Params, RunSpec
 
 
 @pytest.mark.parametrize("N", [1, 10, 50])

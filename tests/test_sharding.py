@@ -34,7 +34,7 @@ def _child(tmp: str) -> dict:
     import jax
     jax.config.update("jax_enable_x64", True)
     import granjax
-    from granjax import cli, drivers
+    from granjax import checkpoint, cli, drivers
 
     assert len(jax.devices()) == 4
     p = granjax.Params.from_degrees(N=5)
@@ -47,19 +47,19 @@ def _child(tmp: str) -> dict:
         res, _, _ = drivers.sweep(p, PHIS, run(R), devices=dev)
         out[key] = marks(res)
     # interrupted on 4 devices, resumed on 3 (6 runs, no padding): an uninterrupted run's numbers
-    real, calls = drivers._ckpt.save, {"n": 0}
+    real, calls = checkpoint.save, {"n": 0}
 
     def interrupted(*a, **k):
         real(*a, **k)
         calls["n"] += 1
         if calls["n"] == 2:
             raise KeyboardInterrupt
-    drivers._ckpt.save = interrupted
+    checkpoint.save = interrupted
     try:
         drivers.sweep(p, PHIS, run(3), devices=4, checkpoint=tmp)
     except KeyboardInterrupt:
         pass
-    drivers._ckpt.save = real
+    checkpoint.save = real
     out["saves_before_interrupt"] = calls["n"]
     res, _, _ = drivers.sweep(p, PHIS, run(3), devices=3, checkpoint=tmp)
     out["resumed_4_to_3"] = marks(res)
@@ -119,6 +119,7 @@ def test_devices_flag_sets_host_device_count_before_jax_starts():
 
 def test_too_many_devices_once_jax_runs_is_a_clear_error(monkeypatch):
     import jax
+
     from granjax import sharding
 
     monkeypatch.delenv("XLA_FLAGS", raising=False)

@@ -7,8 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from granjax.params import Params, RunSpec
 from granjax.drivers import run_pile, simulate, sweep
+from granjax.params import Params, RunSpec
 
 SHORT = RunSpec(dt=0.01, t_transient=0.0, t_average=5.0, batches=1, chunk=50)
 

@@ -1,5 +1,9 @@
+"""``python -m granjax.full ...``: one run of the full model, its JSON on stdout
+(``granjax.full.runs.main``)."""
+
 import sys
 
-from .core import main
+from .runs import main
 
-sys.exit(main())
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,11 +1,11 @@
 """The full model (Eqs. (3)-(6), ``granjax.full``) against the simplified Eq. (7).
 
-    python -m granjax.compare_full --quick --out DIR      # N = 10 only: 23 s (2 cores, load 1.3)
-    python -m granjax.compare_full --out DIR               # N = 10, 20, 50: 22 min (load 6-10)
+    python -m granjax.full.compare --quick --out DIR      # N = 10 only: 23 s (2 cores, load 1.3)
+    python -m granjax.full.compare --out DIR               # N = 10, 20, 50: 22 min (load 6-10)
 
 Writes DIR/full_compare/ (full_compare.png, data.npz, data.csv, meta.json: the figure
-``full_compare`` of ``granjax reproduce``, drawn by ``granjax.plots``) and DIR/compare_full.json
-(the numbers, with the simulated N = 1 check).
+``full_compare`` of ``granjax reproduce``, written by ``granjax.figdata`` and drawn by
+``granjax.plots``) and DIR/compare_full.json (the numbers, with the simulated N = 1 check).
 
 N = 1 is exact on both sides (quadratures: ``granjax.full.one_grain_full_mean_velocity`` and
 ``granjax.exact.one_grain_mean_velocity``), checked against a simulation of the full model.
@@ -21,7 +21,10 @@ and the grid angle below it. phi_half: the angle where H_b reaches N / 2 (our op
 phi_c: the run-away of the flow depth), with its spread from H_b -+ its standard error.
 phi_c of the fit H_b = alpha sin(phi) / sin(phi_c - phi) (``granjax.fits``: the corrected form of
 the paper's Figs. 9-10; the printed sin(phi - phi_c) is a misprint) over the flowing,
-unsaturated angles (``granjax.reproduce._fit_set``).
+unsaturated angles (``granjax.fits.fit_set``).
+
+This module is a study below ``granjax reproduce``: it reaches the full model through the
+``granjax.full`` namespace and never imports ``granjax.reproduce`` (which imports it).
 """
 
 from __future__ import annotations
@@ -34,17 +37,25 @@ from pathlib import Path
 
 import numpy as np
 
+from .. import checkpoint as ck
+from .. import drivers, exact, figdata, full, ramp
+from ..fits import fit_set
+from ..params import Params, RunSpec
 from ..provenance import jsonable, provenance
 
-__all__ = ["compare", "plan", "figure_data", "one_grain_table", "compare_piles", "staircase",
-           "pile_numbers", "renumber", "phi_d_bracket", "half_depth_angle", "half_depth_with_error", "main"]
+__all__ = ["TITLE", "compare", "plan", "figure_data", "one_grain_table", "compare_piles",
+           "staircase", "pile_numbers", "renumber", "phi_d_bracket", "half_depth_angle",
+           "half_depth_with_error", "spec_mode", "main"]
+
+TITLE = ("Full model (Eqs. 3-6) vs Eq. (7): one grain, then H_b, phi_d, phi_c and profiles "
+         "along the same descending staircase")
+"""The title of the figure ``full_compare`` (also ``granjax.reproduce.TITLES["full_compare"]``)."""
 
 
 def _rho_fit_velocity(v_target, phi, phi_s, J):
     """rho of Eq. (7) (N = 1) giving the mean velocity v_target at phi; NaN if none."""
     from scipy.optimize import brentq
 
-    from .. import exact
     if not np.isfinite(v_target):
         return float("nan")
     grid = np.geomspace(0.02, 20.0, 80)
@@ -59,11 +70,22 @@ def _rho_fit_velocity(v_target, phi, phi_s, J):
 
 def one_grain_table(phi_s, J, phis_deg):
     """N = 1, exact: full-model mean velocity, Eq. (7) at rho = 1 and rho = sin^2/phi_s,
-    the rho of Eq. (7) that matches the velocity at each angle, and both thresholds."""
+    the rho of Eq. (7) that matches the velocity at each angle, and both thresholds.
+
+    Args:
+        phi_s: static friction angle (rad).
+        J: moment of inertia of a grain (m d^2, as ``granjax.Params.J``).
+        phis_deg: incline angles (deg), (A,).
+
+    Returns:
+        dict: per angle (A,): phi_deg, v_full, v_rho1, v_rho_paper (mean velocities,
+        (g d)^1/2), rho_fit_velocity (NaN where no rho matches); scalars: rho_paper
+        (sin^2(phi_s)/phi_s), restitution, phi_d_full_deg, phi_d_rho1_deg,
+        phi_d_rho_paper_deg (thresholds, deg), rho_fit_phi_d (the rho of Eq. (7) with the
+        full model's threshold).
+    """
     from scipy.optimize import brentq
 
-    from .. import exact
-    from . import core as full
     rho_paper = math.sin(phi_s) ** 2 / phi_s
     phis = np.radians(np.asarray(phis_deg, float))
     v_full = np.array([full.one_grain_full_mean_velocity(p, phi_s, J) for p in phis])
@@ -84,7 +106,16 @@ def one_grain_table(phi_s, J, phis_deg):
 
 def half_depth_angle(phis_deg, H, N):
     """The angle where H_b first reaches N / 2 going up the grid (linear interpolation): where
-    the flow depth runs away towards the whole pile (None if the grid does not bracket it)."""
+    the flow depth runs away towards the whole pile.
+
+    Args:
+        phis_deg: angles (deg), (A,), any order.
+        H: flow depths (d), (A,).
+        N: number of layers.
+
+    Returns:
+        float | None: the angle (deg), None if the grid does not bracket it.
+    """
     phis, H = np.asarray(phis_deg, float), np.asarray(H, float)
     o = np.argsort(phis)
     phis, H = phis[o], H[o]
@@ -96,10 +127,17 @@ def half_depth_angle(phis_deg, H, N):
 
 
 def plan(quick: bool) -> dict:
-    """Settings of the comparison (angles in deg, times in time units). ``piles``: per N the
-    descending staircase of both models (the same for the full model and Eq. (7)); ``one_grain``:
-    angles of the exact N = 1 tables; ``one_grain_sim``: the simulated N = 1 check (standalone
-    ``compare`` only). Quick: N = 10 only, short (a smoke test, seconds of simulation)."""
+    """Settings of the comparison (angles in deg, times in time units).
+
+    Args:
+        quick: N = 10 only, short (a smoke test, seconds of simulation); else N = 10, 20, 50.
+
+    Returns:
+        dict: dt, energy_tol, ``one_grain`` (lo, hi, step) of the exact N = 1 tables (deg),
+        ``one_grain_sim`` (the simulated N = 1 check of the standalone ``compare`` only:
+        phis, t), ``piles`` ({N: dict(phis, t_transient, t_average, replicas, batches)}: the
+        descending staircase, the same for the full model and Eq. (7)), profile_phis (deg).
+    """
     if quick:
         return dict(dt=0.01, energy_tol=1e-10, one_grain=(16.0, 60.0, 4.0),
                     one_grain_sim=dict(phis=[20.0, 30.0, 45.0], t=200.0),
@@ -120,11 +158,25 @@ def plan(quick: bool) -> dict:
 
 def figure_data(spec: dict, *, phi_s_deg: float = 40.0, J: float = 0.5, seed: int = 0,
                 bar=None, say=None, checkpoint=None, resume: bool = False) -> tuple[dict, dict, dict]:
-    """(arrays, table, numbers) of the ``full_compare`` figure from a ``plan``-like ``spec``:
-    the exact N = 1 comparison (``one_grain_table``) and both models along the same descending
-    staircase for each N of ``spec["piles"]`` (``compare_piles``). ``granjax reproduce`` and
-    ``compare`` both write it with ``granjax.reproduce.write_figure``. ``checkpoint``,
-    ``resume``: see ``compare_piles``."""
+    """The ``full_compare`` figure's data: the exact N = 1 comparison (``one_grain_table``) and
+    both models along the same descending staircase for each N of ``spec["piles"]``
+    (``compare_piles``). ``granjax reproduce`` and ``compare`` both write it with
+    ``granjax.figdata.write_figure``.
+
+    Args:
+        spec: a ``plan``-like dict (one_grain, piles, dt, energy_tol, profile_phis).
+        phi_s_deg: static friction angle (deg).
+        J: moment of inertia of a grain (m d^2, as ``granjax.Params.J``).
+        seed: random starts (``PRNGKey(seed)`` folded with the replica).
+        bar: a ``granjax.progress.Progress`` to advance, or None.
+        say: a print-like callable for progress lines, or None.
+        checkpoint, resume: see ``compare_piles``.
+
+    Returns:
+        tuple: (arrays for data.npz: ``n1_*`` (one grain, per angle), ``N{N}_*`` per pile,
+        Ns, profile_phis, n1_scalars; table columns for data.csv (unequal lengths: pad with
+        ``granjax.figdata.pad_columns``); numbers: dict(one_grain, piles)).
+    """
     phi_s = math.radians(phi_s_deg)
     lo, hi, step = spec["one_grain"]
     g = one_grain_table(phi_s, J, np.arange(lo, hi + 1e-9, step))
@@ -154,12 +206,20 @@ def compare(quick: bool = True, out: str | Path = "compare_full_out", *, phi_s_d
             J: float = 0.5, seed: int = 0, verbose: bool = True) -> dict:
     """Run the comparison and write ``out/full_compare/`` (PNG, data.npz, data.csv,
     meta.json: the figure ``full_compare`` of ``granjax reproduce``, same drawer) and
-    ``out/compare_full.json`` (the numbers, plus the simulated N = 1 check). Returns that
-    JSON dict."""
-    from .. import drivers
-    from . import core as full
-    from ..reproduce import core as R
-    from ..params import Params, RunSpec
+    ``out/compare_full.json`` (the numbers, plus the simulated N = 1 check). Enables float64.
+
+    Args:
+        quick: ``plan(quick)``.
+        out: output folder (created).
+        phi_s_deg: static friction angle (deg).
+        J: moment of inertia of a grain (m d^2, as ``granjax.Params.J``).
+        seed: random starts.
+        verbose: print progress lines.
+
+    Returns:
+        dict: the content of compare_full.json (command, phi_s_deg, J, seed, wall_s (s),
+        one_grain, piles).
+    """
     drivers.enable_x64()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -167,7 +227,7 @@ def compare(quick: bool = True, out: str | Path = "compare_full_out", *, phi_s_d
     phi_s = math.radians(phi_s_deg)
     say = print if verbose else (lambda *a, **k: None)
     t_start = time.perf_counter()
-    cmd = f"python -m granjax.compare_full {'--quick ' if quick else ''}--out {out}"
+    cmd = f"python -m granjax.full.compare {'--quick ' if quick else ''}--out {out}"
 
     # ---- N = 1, simulated (checks the integrator against the quadrature)
     sim = spec["one_grain_sim"]
@@ -186,12 +246,12 @@ def compare(quick: bool = True, out: str | Path = "compare_full_out", *, phi_s_d
                                           v_exact=v_ex1.tolist(), t_transient=sim["t"],
                                           t_average=sim["t"])
     wall = time.perf_counter() - t_start
-    meta = dict(figure="full_compare", title=R.TITLES["full_compare"], mode=spec_mode(quick),
+    meta = dict(figure="full_compare", title=TITLE, mode=spec_mode(quick),
                 command=cmd, method="stickslip (Eq. (7)) / event-driven (full)",
                 precision="float64", dt=spec["dt"], seed=seed, phi_s_deg=phi_s_deg, J=J,
                 numbers=nums, settings=dict(_jsonable_plan(spec)), wall_s=wall,
                 **provenance())
-    png = R.write_figure(out, "full_compare", arrays, R._pad(table), meta)
+    png = figdata.write_figure(out, "full_compare", arrays, figdata.pad_columns(table), meta)
     summary = dict(command=cmd, phi_s_deg=phi_s_deg, J=J, seed=seed, wall_s=wall, **nums)
     (out / "compare_full.json").write_text(json.dumps(jsonable(summary), indent=1))
     say(f"wrote {png} and {out / 'compare_full.json'} ({wall:.0f} s)")
@@ -200,10 +260,16 @@ def compare(quick: bool = True, out: str | Path = "compare_full_out", *, phi_s_d
 
 def renumber(out: str | Path) -> dict:
     """Recompute the numbers (phi_d brackets, phi_half, fits) of ``out/full_compare`` from its
-    data alone (no simulation) and rewrite its meta.json, PNG and ``out/compare_full.json``."""
-    from ..reproduce import core as R
+    data alone (no simulation) and rewrite its meta.json, PNG and ``out/compare_full.json``.
+
+    Args:
+        out: the folder of a ``compare`` (or ``granjax reproduce``) run.
+
+    Returns:
+        dict: the rewritten compare_full.json content (its ``piles`` renumbered).
+    """
     out = Path(out)
-    _, arrays, meta = R.load_figure(out / "full_compare")
+    _, arrays, meta = figdata.load_figure(out / "full_compare")
     for N in np.asarray(arrays["Ns"]).tolist():
         d = meta["numbers"]["piles"][str(N)]
         for name in ("full", "rho1", "rho_paper"):
@@ -211,8 +277,8 @@ def renumber(out: str | Path) -> dict:
                 continue
             r = {k: arrays[f"N{N}_{name}_{k}"] for k in ("H_b", "H_b_err", "flowing")}
             d[name].update(pile_numbers(arrays[f"N{N}_phis"], r, int(N)))
-    R._write_data(out / "full_compare", arrays, meta)
-    R.redraw(out / "full_compare")
+    figdata.write_data(out / "full_compare", arrays, meta)
+    figdata.redraw(out / "full_compare")
     js = out / "compare_full.json"
     summary = json.loads(js.read_text()) if js.is_file() else {}
     summary["piles"] = meta["numbers"]["piles"]
@@ -221,6 +287,14 @@ def renumber(out: str | Path) -> dict:
 
 
 def spec_mode(quick: bool) -> str:
+    """The ``mode`` recorded in meta.json: ``"quick"`` or ``"full"``.
+
+    Args:
+        quick: quick plan.
+
+    Returns:
+        str: the mode.
+    """
     return "quick" if quick else "full"
 
 
@@ -243,9 +317,17 @@ def _flowing_replicas(hops_last):
 
 
 def phi_d_bracket(phis_deg, flowing):
-    """(last angle at rest, first angle flowing) of a descending staircase: the lowest angle
-    from which the flow survives at every larger angle of the grid, and the grid angle below
-    it (None where the grid does not bracket: everything flows, or nothing)."""
+    """The phi_d bracket of a descending staircase: the lowest angle from which the flow
+    survives at every larger angle of the grid, and the grid angle below it.
+
+    Args:
+        phis_deg: angles (deg), (A,), any order.
+        flowing: (A,) bool, did the flow survive at each angle.
+
+    Returns:
+        tuple: (last angle at rest, first angle flowing), deg; either None where the grid does
+        not bracket (everything flows, or nothing).
+    """
     phis = np.asarray(phis_deg, float)
     f = np.asarray(flowing, bool)
     o = np.argsort(phis)
@@ -259,8 +341,18 @@ def phi_d_bracket(phis_deg, flowing):
 
 
 def half_depth_with_error(phis_deg, H, H_err, N):
-    """``half_depth_angle`` of H and its spread from H -+ H_err (half the distance between the
-    crossings of H + err and H - err; None where one of them is not bracketed)."""
+    """``half_depth_angle`` of H and its spread from H -+ H_err.
+
+    Args:
+        phis_deg: angles (deg), (A,).
+        H: flow depths (d), (A,).
+        H_err: their standard errors (d), (A,) (NaN counts as 0).
+        N: number of layers.
+
+    Returns:
+        tuple: (angle, deg, or None; spread, deg: half the distance between the crossings of
+        H + err and H - err, None where one of them is not bracketed).
+    """
     mid = half_depth_angle(phis_deg, H, N)
     e = np.nan_to_num(np.asarray(H_err, float), nan=0.0)
     hi = half_depth_angle(phis_deg, np.asarray(H) + e, N)
@@ -274,14 +366,28 @@ def staircase(model: str, params, phis_deg, run, *, energy_tol=None, bar=None, s
     every replica starts randomly (key fold_in(PRNGKey(seed), r), the same start for both
     models) at the largest angle; each lower angle continues from the end state of the previous
     one, then runs ``run.t_transient`` and averages over ``run.t_average`` in ``run.batches``
-    batches. ``model``: "full" (``granjax.full.steady_point_full``) or "eq7"
-    (``granjax.ramp.steady_point``, Eq. (7) at ``params.rho``). Returns arrays in the order of
-    ``phis_deg``: H_b, H_b_err, Gamma_s(_err), H_s, v (A, N), v_err, v_top(_err), flowing
-    (A,) (at least half the replicas still moving in the last batch), flowing_replicas (A, R),
-    and for the full model its per-point diagnostics (shocks, min_event_loss, max_drift,
-    budget, sub_steps_per_step, rejected: (A, R))."""
-    from . import core as full
-    from .. import ramp
+    batches.
+
+    Args:
+        model: "full" (``granjax.full.steady_point_full``) or "eq7"
+            (``granjax.ramp.steady_point``, Eq. (7) at ``params.rho``).
+        params: a ``granjax.Params`` (its phi is replaced by each angle).
+        phis_deg: angles (deg), (A,).
+        run: a ``granjax.RunSpec`` (dt, durations in time units, replicas R, batches, seed).
+        energy_tol: the full model's energy tolerance (None: its default).
+        bar: a ``granjax.progress.Progress`` to advance, or None.
+        say: a print-like callable for one line per angle, or None.
+
+    Returns:
+        dict: arrays in the order of ``phis_deg``: H_b, H_b_err, Gamma_s(_err), H_s, Gamma_b
+        (A,), v, v_err (A, N) ((g d)^1/2), v_top(_err) (A,), flowing (A,) (at least half the
+        replicas still moving in the last batch), flowing_replicas (A, R), and for the full
+        model its per-point diagnostics (shocks, min_event_loss, max_drift, budget,
+        sub_steps_per_step, rejected: (A, R)).
+
+    Raises:
+        ValueError: unknown ``model``.
+    """
     phis = np.asarray(phis_deg, float)
     pts, carries = {}, None
     for phi in sorted(phis.tolist(), reverse=True):
@@ -318,15 +424,25 @@ def staircase(model: str, params, phis_deg, run, *, energy_tol=None, bar=None, s
 
 def pile_numbers(phis_deg, r: dict, N: int) -> dict:
     """phi_d bracket, phi_c (H_b = N/2, with its spread) and the guideline fit
-    H_b = alpha sin(phi)/sin(phi_c - phi) (``granjax.reproduce._fit_set``: ``granjax.fits``
-    over the flowing, unsaturated points, errors floored at 5 %) of one staircase."""
-    from ..reproduce.core import _fit_set
+    H_b = alpha sin(phi)/sin(phi_c - phi) (``granjax.fits.fit_set``: over the flowing,
+    unsaturated points, errors floored at 5 %) of one staircase.
+
+    Args:
+        phis_deg: angles (deg), (A,), any order.
+        r: ``{"H_b", "H_b_err", "flowing"}`` arrays (A,) in the order of ``phis_deg``.
+        N: number of layers.
+
+    Returns:
+        dict: phi_d_rest_deg, phi_d_flow_deg, phi_d_deg (their mean), phi_half_deg,
+        phi_half_err_deg (deg or None), fit (``granjax.fits.fit_divergence`` dict or None),
+        fit_used (list of A bools, in the order of ``phis_deg``).
+    """
     phis = np.asarray(phis_deg, float)
     o = np.argsort(phis)  # the helpers below read the grid in increasing angle
     H, H_err, flowing = (np.asarray(r[k])[o] for k in ("H_b", "H_b_err", "flowing"))
     rest, flow = phi_d_bracket(phis[o], flowing)
     half, half_err = half_depth_with_error(phis[o], H, H_err, N)
-    use_sorted, fit = _fit_set(phis[o], H, H_err, flowing, N)
+    use_sorted, fit = fit_set(phis[o], H, H_err, flowing, N)
     use = np.zeros(phis.size, bool)
     use[o] = use_sorted
     if fit is not None and fit.get("at_bound"):
@@ -340,19 +456,33 @@ def pile_numbers(phis_deg, r: dict, N: int) -> dict:
 def compare_piles(Ns_spec: dict, *, phi_s_deg=40.0, J=0.5, dt=0.01, seed=0, energy_tol=1e-10,
                   rho_paper=None, bar=None, say=None, checkpoint=None,
                   resume: bool = False) -> tuple[dict, dict]:
-    """Both models along the same descending staircase for each N of ``Ns_spec``
-    ({N: dict(phis, t_transient, t_average, replicas, batches)}): the full model, Eq. (7) at
-    rho = 1 and (if ``rho_paper``) at rho = rho_paper. Returns (arrays, numbers): arrays
-    ``N{N}_phis`` and ``N{N}_{full,rho1,rho_paper}_{H_b,H_b_err,v,v_err,Gamma_s,...}``;
-    numbers per N and model: ``pile_numbers`` plus wall seconds and the full model's
-    conservation diagnostics (largest drift, budget, smallest event loss, sub-steps).
+    """Both models along the same descending staircase for each N of ``Ns_spec``: the full
+    model, Eq. (7) at rho = 1 and (if ``rho_paper``) at rho = rho_paper.
 
-    ``checkpoint``: a folder; each finished staircase (one N, one model) is written there
-    atomically (``granjax.checkpoint``, ``full_compare_N{N}_{model}.npz``, with its settings),
-    and with ``resume`` a staircase whose file exists is loaded instead of run (a file of other
-    settings is refused: ``CheckpointError``, nothing overwritten)."""
-    from .. import checkpoint as ck
-    from ..params import Params, RunSpec
+    Args:
+        Ns_spec: ``{N: dict(phis, t_transient, t_average, replicas, batches)}`` (deg, time
+            units).
+        phi_s_deg: static friction angle (deg).
+        J: moment of inertia of a grain (m d^2, as ``granjax.Params.J``).
+        dt: time step (time units).
+        seed: random starts (the same for both models).
+        energy_tol: the full model's energy tolerance.
+        rho_paper: a third model, Eq. (7) at this rho, or None.
+        bar: a ``granjax.progress.Progress`` to advance, or None.
+        say: a print-like callable for progress lines, or None.
+        checkpoint: a folder, or None; each finished staircase (one N, one model) is written
+            there atomically (``granjax.checkpoint``, ``full_compare_N{N}_{model}.npz``, with
+            its settings).
+        resume: a staircase whose checkpoint exists is loaded instead of run (a file of other
+            settings is refused: ``CheckpointError``, nothing overwritten).
+
+    Returns:
+        tuple: (arrays: ``N{N}_phis`` and
+        ``N{N}_{full,rho1,rho_paper}_{H_b,H_b_err,v,v_err,Gamma_s,...}``; numbers
+        ``{str(N): {"settings": ..., model: pile_numbers + wall_s (s), rho, pile_time_units and
+        for the full model its conservation diagnostics (largest drift, budget, smallest event
+        loss, sub-steps)}}``).
+    """
     arrays, nums = {}, {}
     for N, s in Ns_spec.items():
         N = int(N)
@@ -405,7 +535,15 @@ def compare_piles(Ns_spec: dict, *, phi_s_deg=40.0, J=0.5, dt=0.01, seed=0, ener
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m granjax.compare_full", description=__doc__.split("\n\n")[0])
+    """``python -m granjax.full.compare [--quick] [--out DIR] [--seed S] [--renumber]``.
+
+    Args:
+        argv: command-line arguments (default ``sys.argv[1:]``).
+
+    Returns:
+        int: the exit status (0).
+    """
+    ap = argparse.ArgumentParser(prog="python -m granjax.full.compare", description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="N = 10 only, short runs (about 25 s)")
     ap.add_argument("--out", default="compare_full_out", help="output folder")
     ap.add_argument("--seed", type=int, default=0)

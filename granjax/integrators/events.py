@@ -22,9 +22,19 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jax import lax
 
-__all__ = ["SLIP_MARGIN", "GRAZE_TOL", "MAX_ITER_PER_STEP", "N_SAMPLES", "N_BISECT", "N_NEWTON",
+__all__ = ["V_CATCH", "THETA_CATCH", "SLIP_MARGIN", "GRAZE_TOL", "MAX_ITER_PER_STEP", "N_SAMPLES", "N_BISECT",
+           "N_NEWTON",
            "quintic", "horner", "horner_d", "crossing_candidates", "first_crossing", "slip_time",
            "safe_positive", "argmin_mask", "pick", "wrong_way", "on_kink_cluster"]
+
+V_CATCH = 1e-3
+"""Default catch velocity (rad per time unit) of the event-located integrators: a layer
+reaching its trap point with |theta'| <= V_CATCH comes to rest there."""
+
+THETA_CATCH = 1e-3
+"""Default catch excursion (rad, 0.07 % of a cell at phi_s = 40 deg): a layer reaching its trap
+point that the force beyond the kink turns back within theta'^2 / (2 |theta''|) <= THETA_CATCH
+comes to rest there."""
 
 SLIP_MARGIN = 1e-12
 """A held layer is released by the complementarity check when its force is outside the trap

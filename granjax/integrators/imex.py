@@ -1,6 +1,6 @@
 """A fixed-step integrator of Eq. (7) with the quadratic friction treated linearly implicitly.
 
-Why: the explicit RK4 step of ``granjax.naive`` is limited by the friction, not by the
+Why: the explicit RK4 step of ``granjax.integrators.naive`` is limited by the friction, not by the
 gravity/trap dynamics: the friction Jacobian -K^-1 W diag(2 rho |theta'|) has eigenvalues up to
 2 rho |theta'| lambda_max(K^-1 W) ~ 2.7 rho |theta'| N, so dt < ~1.2 / (rho N) (measured in
 ``docs/benchmarks/scaling.md``). This module removes that limit and keeps everything else of the
@@ -75,9 +75,10 @@ R = (S + u u^T / d)^-1 (d > 0) is PSD and R <= S^-1, so by induction S_n >= I (T
 T_nn - 1 >= 1 from n = 1): every pivot is invertible and well conditioned, sigma >= d, and the
 2 x 2 inverses are written out (no LAPACK call in the loop). d_n = 0 is allowed (d = 0 solves
 K x = b). Agrees with the dense solve to ~1e-14 relative at N = 50 and ~1e-12 at N = 1000
-(``tests/test_imex.py`` asserts 1e-12 at N = 7, 50, J = 0, 0.5). ``shifted_solve_dense`` (Gauss-Jordan inverse of K + diag(d), O(N^3)) is the check;
+(``tests/test_imex.py`` asserts 1e-12 at N = 7, 50, J = 0, 0.5). ``shifted_solve_dense``
+(Gauss-Jordan inverse of K + diag(d), O(N^3)) is the check;
 it is not used as a small-N fallback because it was never measured faster (one solve, 2-core
-CPU, ``python -m benchmarks.implicit``: a tie at N = 7, 8.1 against 8.2 us, then 16.3 against
+CPU, ``python -m benchmarks.speed.implicit``: a tie at N = 7, 8.1 against 8.2 us, then 16.3 against
 8.7 us at N = 20 and 106 against 14.1 us at N = 50).
 """
 
@@ -88,8 +89,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from .. import model
-from .naive import wrap, fixed_steps
 from ..system import PileState, System, chain_solve_tridiagonal, spd_inverse
+from .naive import fixed_steps, wrap
 
 __all__ = ["advance", "step", "friction_substep", "verlet_substep", "shifted_solve",
            "shifted_solve_dense"]
@@ -188,7 +189,7 @@ def step(sys: System, theta, omega, dt):
 
 def advance(sys: System, st: PileState, n_steps: int, dt) -> PileState:
     """``n_steps`` steps of length ``dt`` (time units), re-indexing theta after each step with
-    ``naive.wrap`` (the trap handling of ``granjax.naive``), the dissipated energy accumulated in
+    ``naive.wrap`` (the trap handling of ``granjax.integrators.naive``), the dissipated energy accumulated in
     ``st.dissipated``. Same signature and state fields as ``naive.advance``."""
     def one_step(theta, omega, k, dissipated):
         theta, omega, diss = step(sys, theta, omega, dt)

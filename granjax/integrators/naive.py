@@ -1,6 +1,6 @@
 """The design card's baseline: diffrax fixed-step classical RK4, angles wrapped after each step.
 
-Each step is ``ClassicalRK4().step`` (``granjax.rk4``: a diffrax solver with the stages
+Each step is ``ClassicalRK4().step`` (``granjax.integrators.rk4``: a diffrax solver with the stages
 unrolled) on y = (theta, theta', dissipated) with
 theta'' = K^-1 W g(theta, theta'); afterwards every theta outside [-phi_s, phi_s] is
 re-indexed (theta -> theta -+ 2 phi_s, k += +-1). It ignores the kink at the trap: a step that
@@ -17,8 +17,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from .. import model
-from .rk4 import ClassicalRK4
 from ..system import PileState, System
+from .rk4 import ClassicalRK4
 
 __all__ = ["advance", "step", "fixed_steps", "wrap", "vector_field"]
 
@@ -53,7 +53,7 @@ def step(sys: System, theta, omega, k, dissipated, dt, solver=_SOLVER):
 
 
 def fixed_steps(st: PileState, n_steps: int, dt, one_step) -> PileState:
-    """The fixed-step loop of the wrapping integrators (``naive``, ``granjax.imex``):
+    """The fixed-step loop of the wrapping integrators (``naive``, ``granjax.integrators.imex``):
     ``n_steps`` times (theta, omega, k, dissipated) <- ``one_step`` of them (one step of
     length dt, re-indexing included), with time, step and hop counters kept."""
     def body(_, s):
@@ -69,6 +69,6 @@ def fixed_steps(st: PileState, n_steps: int, dt, one_step) -> PileState:
 
 def advance(sys: System, st: PileState, n_steps: int, dt, solver=_SOLVER) -> PileState:
     """``n_steps`` naive steps of ``dt`` with the diffrax solver ``solver`` (default
-    ``ClassicalRK4()``; ``granjax.rk4.GenericRK4()`` gives the same numbers at about twice the
+    ``ClassicalRK4()``; ``granjax.integrators.rk4.GenericRK4()`` gives the same numbers at about twice the
     cost, for the benchmarks)."""
     return fixed_steps(st, n_steps, dt, lambda th, om, k, D: step(sys, th, om, k, D, dt, solver))

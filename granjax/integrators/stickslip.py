@@ -39,18 +39,28 @@ A pile at rest below phi_s therefore stays exactly at rest (P = 0, theta'' = 0 e
 from __future__ import annotations
 
 import equinox as eqx
-import jax
 import jax.numpy as jnp
 from jax import lax
 
 from .. import model
-from .rk4 import rk4_step
-from ..params import THETA_CATCH, V_CATCH
 from ..system import PileState, System, constrained_inverse
-from .events import (MAX_ITER_PER_STEP, SLIP_MARGIN, argmin_mask, crossing_candidates,
-                     first_crossing, horner, horner_d, on_kink_cluster, pick, quintic, safe_positive,
-                     slip_time, wrong_way)
-from .loops import while_if_needed, while_loop
+from . import heldset
+from .events import (
+    MAX_ITER_PER_STEP,
+    SLIP_MARGIN,
+    THETA_CATCH,
+    V_CATCH,
+    crossing_candidates,
+    first_crossing,
+    horner,
+    horner_d,
+    pick,
+    quintic,
+    safe_positive,
+    slip_time,
+)
+from .loops import while_loop
+from .rk4 import rk4_step
 
 __all__ = ["init_state", "advance", "refresh", "settle", "iterate", "acceleration", "reaction",
            "violation", "SLIP_MARGIN", "MAX_ITER_PER_STEP", "THETA_CATCH", "V_CATCH"]
@@ -119,13 +129,9 @@ def _release_P(P, K, e):
 
 def _release(sys: System, st: PileState, e, to_plus):
     """Release held layer n (mask e) onto the +phi_s side (forward, k += 1) or the -phi_s
-    side."""
-    m = e > 0
-    return eqx.tree_at(
-        lambda s: (s.P, s.held, s.fresh, s.theta, s.k, s.n_slips), st,
-        (_release_P(st.P, sys.K, e), st.held & ~m, st.fresh & ~m,
-         jnp.where(m, jnp.where(to_plus, sys.phi_s, -sys.phi_s), st.theta),
-         st.k + e * jnp.where(to_plus, 1.0, 0.0), st.n_slips + 1))
+    side (``heldset.release``), P updated."""
+    return eqx.tree_at(lambda s: s.P, heldset.release(st, e, to_plus, sys.phi_s),
+                       _release_P(st.P, sys.K, e))
 
 
 def violation(sys: System, react, held):
@@ -134,77 +140,48 @@ def violation(sys: System, react, held):
 
 
 def _hold_at_kink(sys: System, s: PileState, e) -> PileState:
-    """Hold the free layer of mask e, resting on its trap point with zero velocity: canonical
-    position -phi_s (one hop less if it rests on +phi_s), held, fresh, P updated."""
-    m = e > 0
-    up = pick(s.theta, e) > 0
-    return eqx.tree_at(lambda x: (x.theta, x.k, x.held, x.fresh, x.P), s,
-                       (jnp.where(m, -sys.phi_s, s.theta), s.k - e * jnp.where(up, 1.0, 0.0),
-                        s.held | m, s.fresh | m, _catch_P(s.P, e)))
+    """Hold the free layer of mask e, resting on its trap point with zero velocity
+    (``heldset.hold_at_kink``), P updated."""
+    return eqx.tree_at(lambda x: x.P, heldset.hold_at_kink(s, e, sys.phi_s), _catch_P(s.P, e))
+
+
+def _catch_one(sys: System, s: PileState, e) -> PileState:
+    """Catch the free layer of mask e: inelastic projection onto theta'_n = 0 in the
+    kinetic-energy metric (the energy 1/2 theta'_n^2 / P_nn it removes counts as dissipated),
+    then hold it."""
+    w = pick(s.omega, e)
+    col = s.P @ e
+    pnn = safe_positive(e @ col)
+    s = eqx.tree_at(lambda x: (x.omega, x.dissipated, x.n_catches), s,
+                    (jnp.where(e > 0, 0.0, s.omega - col * (w / pnn)),
+                     s.dissipated + 0.5 * w * w / pnn, s.n_catches + 1))
+    return _hold_at_kink(sys, s, e)
 
 
 def _catch_cluster(sys: System, st: PileState, v_catch, loop_kind: str) -> PileState:
     """After a catch, also catch every other free layer resting on its trap point with
-    |theta'| <= v_catch (one after the other, each an inelastic projection whose energy counts
-    as dissipated). The complementarity problem then releases, with zero velocity, those the
-    chain pushes out. Caught one at a time, neighbours on their kinks would kick each other
-    back across them at a single instant without end."""
-    def cluster(s):
-        return on_kink_cluster(sys.phi_s, s.held, s.theta, s.omega, v_catch)
+    |theta'| <= v_catch (``heldset.catch_cluster``)."""
+    return heldset.catch_cluster(st, sys.phi_s, v_catch, lambda s, e: _catch_one(sys, s, e),
+                                 sys.N, loop_kind)
 
-    def body(carry):
-        s, i = carry
-        e = argmin_mask(jnp.where(cluster(s), 0.0, 1.0))
-        w = pick(s.omega, e)
-        col = s.P @ e
-        pnn = safe_positive(e @ col)
-        # inelastic projection onto theta'_n = 0 in the kinetic-energy metric, then hold
-        s = eqx.tree_at(lambda x: (x.omega, x.dissipated, x.n_catches), s,
-                        (jnp.where(e > 0, 0.0, s.omega - col * (w / pnn)),
-                         s.dissipated + 0.5 * w * w / pnn, s.n_catches + 1))
-        return _hold_at_kink(sys, s, e), i + 1
-
-    return while_if_needed(lambda c: jnp.any(cluster(c[0])) & (c[1] < sys.N), body,
-                            (st, jnp.array(0)), sys.N, loop_kind)[0]
-
-
-def _wrong_way(sys: System, s: PileState):
-    """How hard a free layer resting on its trap point with zero velocity is pushed back
-    across the kink (theta''_n pointing out of its cell); -inf where that is not the case.
-    Such a layer, released together with its neighbours, must be held again."""
-    return wrong_way(sys.phi_s, s.held, s.theta, s.omega, s.acc)
 
 def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
     """Recompute theta'' and the held forces and settle the held set's complementarity
-    problem: release held layers whose force is outside the trap bounds, and hold again layers
-    just released (resting on their kink, zero velocity) that the chain now pushes back across
-    it, the worst first, until neither happens (at most 2N pivots). Layers caught or held again
-    during the current grid step (``fresh``) are not released before the next one: a force
-    sitting on its bound would otherwise be caught and released without end at one instant."""
+    problem (``heldset.settle``): release held layers whose force is outside the trap bounds,
+    and hold again layers just released (resting on their kink, zero velocity) that the chain
+    now pushes back across it, the worst first, until neither happens (at most 2N pivots).
+    Layers caught or held again during the current grid step (``fresh``) are not released
+    before the next one: a force sitting on its bound would otherwise be caught and released
+    without end at one instant."""
     def evaluate(s):
         acc = acceleration(sys, s.P, s.theta, s.omega)
         return eqx.tree_at(lambda x: (x.acc, x.react), s, (acc, reaction(sys, acc, s.held)))
 
-    def cond(carry):
-        s, i = carry
-        bad = (jnp.max(violation(sys, s.react, s.held & ~s.fresh)) > SLIP_MARGIN) | \
-            (jnp.max(_wrong_way(sys, s)) > SLIP_MARGIN)
-        return bad & (i < 2 * sys.N)
+    def viol(s):
+        return violation(sys, s.react, s.held & ~s.fresh), s.react > sys.upper
 
-    def body(carry):
-        s, i = carry
-        v = violation(sys, s.react, s.held & ~s.fresh)
-        ww = _wrong_way(sys, s)
-        release = jnp.max(v) > SLIP_MARGIN
-        e_rel = argmin_mask(-v)
-        released = _release(sys, s, e_rel, pick(s.react, e_rel) > sys.upper)
-        # held again, and fresh: not released by slip detection before the next grid step
-        # (else a force sitting on its bound would be released and re-held at one instant)
-        held = _hold_at_kink(sys, s, argmin_mask(-ww))
-        s = jax.tree_util.tree_map(lambda x, y: jnp.where(release, x, y), released, held)
-        return evaluate(s), i + 1
-
-    return while_if_needed(cond, body, (evaluate(st), jnp.array(0)), 2 * sys.N, loop_kind)[0]
+    return heldset.settle(st, sys.phi_s, viol, lambda s, e, up: _release(sys, s, e, up),
+                          lambda s, e: _hold_at_kink(sys, s, e), evaluate, sys.N, loop_kind)
 
 
 # ---------------------------------------------------------------- one iteration
@@ -354,7 +331,8 @@ def advance(sys: System, st: PileState, n_steps: int, dt, v_catch=V_CATCH, loop_
     A layer reaching its trap point re-indexes, unless it is oscillating about the trap with
     vanishing amplitude: |theta'| <= ``v_catch`` (rad per time unit), or the force beyond the
     kink turns it back within an excursion theta'^2 / (2 |theta''|) <= ``theta_catch`` (rad);
-    then it is caught (comes to rest; the energy removed counts as dissipated). A run needing more than ``MAX_ITER_PER_STEP`` sub-steps per grid
+    then it is caught (comes to rest; the energy removed counts as dissipated). A run needing
+    more than ``MAX_ITER_PER_STEP`` sub-steps per grid
     step on average is stopped and flagged (``stalled`` counts it); time is never skipped
     silently."""
     if isinstance(n_steps, int) and n_steps == 0:

@@ -36,15 +36,16 @@ exponent is not among them).
 
 The pile (``pile_gradient``). State: (theta, theta') of the free layers (held layers' tangent
 components are zero: a held layer sits at its trap with zero velocity; the tangents are masked
-to the free layers at every segment boundary); the segment map is ``granjax.shadowing._segment``
-(the stick-slip integrator; event times differentiated, so the saltation at every re-indexing,
-catch and slip is in the tangent). The observable integral is the relative displacement x_n
-(``granjax.model.displacement``), J_n = dx_n/dt = -cos(theta_n) theta'_n; the mean velocity
-profile is v = cumsum(<J>) and the flow measure (H_b, Q, v_top, Gamma_s) follows by the chain
-rule at the ensemble-mean profile, as in ``windowed_gradient``. An ensemble of independent
-trajectories gives the error bar (spread / sqrt(count)).
+to the free layers at every segment boundary); the segment map is
+``granjax.sensitivity.shadowing.segment`` (the stick-slip integrator; event times
+differentiated, so the saltation at every re-indexing, catch and slip is in the tangent). The
+observable integral is the relative displacement x_n (``granjax.model.displacement``), J_n =
+dx_n/dt = -cos(theta_n) theta'_n; the mean velocity profile is v = cumsum(<J>) and the flow
+measure (H_b, Q, v_top, Gamma_s) follows by the chain rule at the ensemble-mean profile, as in
+``windowed_gradient``. An ensemble of independent trajectories gives the error bar (spread /
+sqrt(count)).
 
-Measured (``python -m benchmarks.nilss``, docs/benchmarks/nilss*.md): Lorenz-63 d<z>/drho =
+Measured (``python -m benchmarks.studies.nilss``, docs/benchmarks/nilss*.md): Lorenz-63 d<z>/drho =
 1.0171 +- 0.0004 (8 seeds, T = 198; literature ~1.01) and N = 1 within 0.1 % of the closed form,
 but at N = 50 (18-22 deg) NILSS is **not** a valid estimator of d<H_b>/dp: the spectrum has an
 exponent indistinguishable from zero besides the flow direction (20 deg: 0.69, 0.43, 0.20, 0.08,
@@ -59,21 +60,20 @@ Units: times in (d/g)^1/2, exponents per time unit, derivatives per radian (angl
 
 from __future__ import annotations
 
-import math
 import time
 
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jax import lax
 import numpy as np
 import scipy.sparse as sps
 import scipy.sparse.linalg as spsl
+from jax import lax
 
+from ..observables import sem
 from ..params import Params, RunSpec
-from .core import _check_wrt
-from .shadowing import (_as_float, _check_observable, _dynamics, _observable_fns, _raise_if_bad,
-                        _segment, _sem, _steps, _with)
+from .shadowing import dynamics, raise_if_bad, segment, whole_steps
+from .table import ENSEMBLE_OBSERVABLES, as_float, check_observable, check_wrt, observable_fns, with_values
 
 __all__ = ["nilss_core", "solve_kkt", "assemble", "estimate", "spectrum", "lorenz_segment",
            "lorenz_gradient",
@@ -115,9 +115,26 @@ def nilss_core(step, carry, n: int, m: int, P: int, K: int, *, seed: int = 0, pr
     direction and the active components at a state (for the first segment's random W).
 
     The first segment starts from v = 0 and m random orthonormal columns orthogonal to f
-    (``seed``). Returns the per-segment records (numpy arrays stacked over segments, keys C, d,
-    R, b, xi, dI, I, J and the diagnostics vnorm, masked, fnorm, n_active; ``h_segment``) for
-    ``solve_kkt`` and ``assemble``, and the final carry."""
+    (``seed``).
+
+    Args:
+        step: the segment map (above).
+        carry: the state at the start (whatever ``step`` takes).
+        n: dimension of the state's tangent space.
+        m: number of homogeneous tangents (0: no shadowing correction).
+        P: number of parameters (inhomogeneous tangents).
+        K: number of segments.
+        seed: seed of the first segment's random homogeneous tangents.
+        progress: optional callable, called with the segment index after each segment.
+
+    Returns:
+        (records, final carry): the per-segment records, numpy arrays stacked over the K
+        segments: ``C`` (K, m, m), ``d`` (K, m, P), ``R`` (K, m, m), ``b`` (K, m, P),
+        ``xi`` (K, P + m), ``dI`` (K, P + m, q), ``I`` (K, q), ``J`` (K, q) and the
+        diagnostics ``vnorm`` (K, P), ``masked``, ``fnorm``, ``n_active`` (K,); and
+        ``h_segment`` (float, the segment's duration, in the system's time unit), for
+        ``solve_kkt`` and ``assemble``.
+    """
     rec = {k: [] for k in ("C", "d", "R", "b", "xi", "dI", "I", "J", "vnorm", "masked", "fnorm",
                            "n_active")}
     V = np.zeros((P + m, n))
@@ -166,7 +183,17 @@ def nilss_core(step, carry, n: int, m: int, P: int, K: int, *, seed: int = 0, pr
 def solve_kkt(C, d, R, b):
     """Coefficients a (K, m, P) minimising sum_i (1/2 a_i^T C_i a_i + d_i^T a_i) subject to
     a_(i+1) = R_(i+1) a_i + b_(i+1) (R, b of the QR at the end of segment i; i = 0..K-2):
-    the KKT system [[C, B^T], [B, 0]] [a; lambda] = [-d; b], sparse, one solve per parameter."""
+    the KKT system [[C, B^T], [B, 0]] [a; lambda] = [-d; b], sparse, one solve per parameter.
+
+    Args:
+        C: (K, m, m) records of ``nilss_core``.
+        d: (K, m, P).
+        R: (K, m, m).
+        b: (K, m, P).
+
+    Returns:
+        a: (K, m, P), the shadowing coefficients (dimensionless; (K, 0, P) when m = 0).
+    """
     K, m, _ = C.shape
     P = d.shape[-1]
     if m == 0:
@@ -192,8 +219,18 @@ def solve_kkt(C, d, R, b):
 def assemble(rec, a, skip: int = 0):
     """d<J>/dp (P, q) from the records and the coefficients over the segments skip..K-skip-1
     (the shadowing direction is least well determined near both ends of the horizon: skipping
-    a few segments there removes most of the O(1/T) bias), with the two terms apart:
-    returns (grad, dict(tangent=..., dilation=..., mean=<J> (q,), T=averaged time))."""
+    a few segments there removes most of the O(1/T) bias), with the two terms apart.
+
+    Args:
+        rec: the records of ``nilss_core``.
+        a: (K, m, P) coefficients from ``solve_kkt``.
+        skip: segments left out at each end (0 <= 2 skip < K).
+
+    Returns:
+        (grad (P, q) d<J>/dp, in units of J per unit of each parameter (per radian for angles),
+        dict(tangent (P, q), dilation (P, q): the two terms of grad; mean: <J> (q,);
+        T: the averaged time)).
+    """
     K = rec["I"].shape[0]
     if not 0 <= 2 * skip < K:
         raise ValueError(f"skip = {skip} leaves no segment of the K = {K}")
@@ -209,7 +246,15 @@ def assemble(rec, a, skip: int = 0):
 
 
 def spectrum(rec) -> np.ndarray:
-    """Lyapunov exponents (m,), per time unit, from the QR factors: mean log|R_jj| / dT."""
+    """Lyapunov exponents from the QR factors: mean log|R_jj| / dT.
+
+    Args:
+        rec: the records of ``nilss_core`` (``R`` (K, m, m), ``h_segment``).
+
+    Returns:
+        (m,) array of the exponents, per time unit of the system ((d/g)^-1/2 for the pile),
+        largest first as the QR orders them.
+    """
     diag = np.abs(np.diagonal(rec["R"], axis1=1, axis2=2))
     return np.log(np.maximum(diag, 1e-300)).mean(0) / rec["h_segment"]
 
@@ -275,8 +320,18 @@ class _LorenzStep:
 
 
 def lorenz_segment(rho: float = 28.0, *, n_samples: int = 4, sub: int = 10, dt: float = 0.005):
-    """The Lorenz-63 segment map (sigma = 10, beta = 8/3), observable z, parameter rho:
-    segments of n_samples * sub RK4 steps of dt."""
+    """The Lorenz-63 segment map (sigma = 10, beta = 8/3), observable z, parameter rho.
+
+    Args:
+        rho: the Rayleigh parameter.
+        n_samples: samples per segment.
+        sub: RK4 steps between two samples.
+        dt: RK4 step (Lorenz time units).
+
+    Returns:
+        the segment map for ``nilss_core`` (n = 3, P = 1, q = 1): segments of
+        n_samples * sub steps of dt.
+    """
     return _LorenzStep(float(rho), n_samples, sub, dt)
 
 
@@ -284,7 +339,22 @@ def lorenz_gradient(rho: float = 28.0, *, K: int = 500, m: int = 1, spinup: floa
                     n_samples: int = 4, sub: int = 10, dt: float = 0.005, seed: int = 0,
                     skip: int = 0) -> dict:
     """d<z>/drho of Lorenz-63 by NILSS over T = K * n_samples * sub * dt (after ``spinup``).
-    Literature: ~1.01 at rho = 28 (e.g. Ni & Wang 2017)."""
+    Literature: ~1.01 at rho = 28 (e.g. Ni & Wang 2017).
+
+    Args:
+        rho: the Rayleigh parameter.
+        K: segments.
+        m: homogeneous tangents.
+        spinup: time run before the horizon (Lorenz time units).
+        n_samples, sub, dt: the segment map (``lorenz_segment``).
+        seed: seed of the start (perturbed (1, 1, 25)) and of the random tangents.
+        skip: segments left out at each end (``assemble``).
+
+    Returns:
+        dict(grad: d<z>/drho, mean: <z>, T: averaged time, tangent, dilation: the two terms
+        of grad, exponents: the m Lyapunov exponents (per time unit), vnorm_max: the
+        largest inhomogeneous tangent after projection).
+    """
     step = lorenz_segment(rho, n_samples=n_samples, sub=sub, dt=dt)
     rng = np.random.default_rng(seed)
     u = jnp.asarray([1.0, 1.0, 25.0] + rng.standard_normal(3))
@@ -309,7 +379,7 @@ def _pile_seg(params: Params, c, wrt, V, n_samples: int, sub_steps: int, run: Ru
     samples (S + 1) of theta' and theta'' (the flow), the tangents of (theta, theta') at the
     samples, and the displacement increment over the segment with its tangents."""
     N = params.N
-    p0 = _as_float(params)
+    p0 = as_float(params)
     vals0 = jnp.stack([getattr(p0, w) for w in wrt])
     free = ~c.st.held
     V = V * jnp.concatenate([free, free])[None]
@@ -319,10 +389,10 @@ def _pile_seg(params: Params, c, wrt, V, n_samples: int, sub_steps: int, run: Ru
     def f(th, om, vals):
         st = eqx.tree_at(lambda s: (s.theta, s.omega), c.st, (th, om))
         cc = eqx.tree_at(lambda x: x.st, c, st)
-        pp = _with(p0, wrt, vals)
+        pp = with_values(p0, wrt, vals)
 
         def piece(cc, _):
-            cc, xs = _segment(pp, cc, 1, sub_steps, run)
+            cc, xs = segment(pp, cc, 1, sub_steps, run)
             return cc, (cc.st.theta, cc.st.omega, cc.st.acc, cc.st.held, xs[0], xs[1])
 
         cc, (ths, oms, accs, helds, x0s, x1s) = lax.scan(piece, cc, None, length=n_samples)
@@ -367,11 +437,23 @@ class _PileStep:
 
 def pile_segment(params: Params, run: RunSpec, wrt=("phi",), *, dT: float = 1.0,
                  n_samples: int = 5) -> _PileStep:
-    """The pile's segment map (segments of dT time units, n_samples samples inside)."""
-    n = _steps(run, dT, "dT")
+    """The pile's segment map for ``nilss_core``.
+
+    Args:
+        params: ``Params`` (radians), one parameter set.
+        run: ``RunSpec`` (dt and the integrator settings).
+        wrt: names from ``PARAMETERS`` (the P inhomogeneous tangents; angles per radian).
+        dT: segment duration, in (d/g)^1/2 (a multiple of n_samples * dt).
+        n_samples: samples inside a segment.
+
+    Returns:
+        the segment map (n = 2N: the tangents of theta and theta'; q = N: the displacement
+        rates J_n, in (g d)^1/2).
+    """
+    n = whole_steps(run, dT, "dT")
     if n % n_samples:
         raise ValueError(f"dT = {dT:g} ({n} steps) must be a multiple of n_samples = {n_samples}")
-    return _PileStep(params, _check_wrt(wrt), n_samples, n // n_samples, _dynamics(run))
+    return _PileStep(params, check_wrt(wrt), n_samples, n // n_samples, dynamics(run))
 
 
 def _prefix(rec, K: int):
@@ -381,8 +463,18 @@ def _prefix(rec, K: int):
 
 
 def estimate(rec, K: int | None = None, skip: int = 0) -> dict:
-    """NILSS estimate from the records of the first K segments (all by default): d<J>/dp (P, q),
-    its tangent and time-dilation parts, <J> (q,), T, and the size of the coefficients."""
+    """NILSS estimate from the records of the first K segments (all by default).
+
+    Args:
+        rec: the records of ``nilss_core`` / ``pile_trajectory``.
+        K: segments used (a prefix: what a shorter run would have recorded); None: all.
+        skip: segments left out at each end.
+
+    Returns:
+        dict(dJ (P, q): d<J>/dp (per radian for angles, per unit for rho and J), tangent and
+        dilation (P, q): its two parts, J_mean (q,): <J>, T: averaged time (in (d/g)^1/2 for
+        the pile), a_max: the largest |coefficient|).
+    """
     r = rec if K is None else _prefix(rec, K)
     a = solve_kkt(r["C"], r["d"], r["R"], r["b"])
     g, parts = assemble(r, a, skip)
@@ -397,21 +489,51 @@ def pile_trajectory(params: Params, state, run: RunSpec, wrt=("phi",), *, m: int
     records also hold, per segment: ``masked`` (largest tangent component on a layer held at
     the segment's end before masking: ~0 if the integrator's tangent respects the traps),
     ``fnorm`` (|f| at the end), ``n_active`` (2 x free layers), ``vnorm`` (inhomogeneous
-    tangents after the projection)."""
+    tangents after the projection).
+
+    Args:
+        params: ``Params`` (radians), one parameter set.
+        state: a prepared carry (``granjax.sensitivity.shadowing.prepare_states``).
+        run: ``RunSpec`` (dt and the integrator settings).
+        wrt: names from ``PARAMETERS``.
+        m: homogeneous tangents.
+        K: segments.
+        dT: segment duration, in (d/g)^1/2.
+        n_samples: samples per segment.
+        seed: seed of the random homogeneous tangents.
+
+    Returns:
+        (records of ``nilss_core`` (n = 2N, q = N), the final carry). Raises
+        ``SimulationError`` if the run blows up or stalls.
+    """
     step = pile_segment(params, run, wrt, dT=dT, n_samples=n_samples)
     rec, c = nilss_core(step, state, 2 * params.N, m, len(step.wrt), K, seed=seed)
-    _raise_if_bad(c, params, run, "nilss")
+    raise_if_bad(c, params, run, "nilss")
     return rec, c
 
 
 def pile_spectrum(params: Params, state, run: RunSpec, *, m: int, K: int, dT: float = 1.0,
                   n_samples: int = 1, seed: int = 0) -> dict:
     """The m leading Lyapunov exponents (flow direction projected out) of one pile trajectory
-    from ``state`` by the QR iteration of ``nilss_core`` over K segments of dT (per time unit;
-    the exponents per segment are returned too, for error bars)."""
+    from ``state`` by the QR iteration of ``nilss_core`` over K segments of dT.
+
+    Args:
+        params: ``Params`` (radians), one parameter set.
+        state: a prepared carry.
+        run: ``RunSpec`` (dt and the integrator settings).
+        m: exponents computed.
+        K: segments.
+        dT: segment duration, in (d/g)^1/2.
+        n_samples: samples per segment.
+        seed: seed of the random tangents.
+
+    Returns:
+        dict(exponents (m,) per (d/g)^1/2, per_segment (K, m) (for error bars), state (the
+        final carry), T = K dT, n_active (K,) (2 x free layers at each segment's end)).
+    """
     step = pile_segment(params, run, ("phi",), dT=dT, n_samples=n_samples)
     rec, c = nilss_core(step, state, 2 * params.N, m, 1, K, seed=seed)
-    _raise_if_bad(c, params, run, "pile_spectrum")
+    raise_if_bad(c, params, run, "pile_spectrum")
     diag = np.log(np.maximum(np.abs(np.diagonal(rec["R"], axis1=1, axis2=2)), 1e-300)) / dT
     return dict(exponents=diag.mean(0), per_segment=diag, state=c, T=K * dT,
                 n_active=rec["n_active"])
@@ -420,16 +542,16 @@ def pile_spectrum(params: Params, state, run: RunSpec, *, m: int, K: int, dT: fl
 def _reduce(ests, observable, wrt) -> dict:
     """Ensemble estimate of d<O>/dp from per-trajectory ``estimate`` results: the chain rule at
     the ensemble-mean profile, error = spread over trajectories / sqrt(count)."""
-    obs, dobs = _observable_fns(observable)
+    obs, dobs = observable_fns(observable)
     v_r = np.stack([np.cumsum(e["J_mean"]) for e in ests])  # (R, N)
     v_mean = v_r.mean(0)
     gO = np.asarray(dobs(jnp.asarray(v_mean)))
     per = {k: np.stack([np.cumsum(e[k], axis=-1) @ gO for e in ests]) for k in ("dJ", "tangent", "dilation")}
     vals = [float(obs(jnp.asarray(v))) for v in v_r]
     return dict(
-        T=float(ests[0]["T"]), value=float(obs(jnp.asarray(v_mean))), value_err=float(_sem(vals)),
+        T=float(ests[0]["T"]), value=float(obs(jnp.asarray(v_mean))), value_err=float(sem(vals)),
         grad={w: float(per["dJ"][:, i].mean()) for i, w in enumerate(wrt)},
-        grad_err={w: float(_sem(per["dJ"][:, i])) for i, w in enumerate(wrt)},
+        grad_err={w: float(sem(per["dJ"][:, i])) for i, w in enumerate(wrt)},
         per_trajectory=dict(value=vals,
                             grad={w: per["dJ"][:, i].tolist() for i, w in enumerate(wrt)},
                             tangent={w: per["tangent"][:, i].tolist() for i, w in enumerate(wrt)},
@@ -449,12 +571,32 @@ def pile_gradient(params: Params, run: RunSpec, states, observable: str = "H_b",
     estimate is also given (from the first K' segments of the same runs: ``by_horizon``).
     ``skip`` segments at both ends of each horizon are left out of the averages.
 
-    Returns a dict like ``windowed_gradient``'s: ``value``, ``grad``, ``grad_err``, ``method``
-    ("nilss"), ``per_trajectory`` (gradients, tangent and time-dilation parts, largest
-    coefficient), ``by_horizon``, ``exponents`` (per trajectory, from the QR factors), the
-    largest masked tangent component and timing."""
-    _check_observable(observable)
-    wrt = _check_wrt(wrt)
+    Args:
+        params: ``Params`` (radians), one parameter set.
+        run: ``RunSpec`` (dt and the integrator settings).
+        states: prepared carries, one per trajectory (``prepare_states``).
+        observable: one of ``ENSEMBLE_OBSERVABLES``.
+        wrt: names from ``PARAMETERS``.
+        m: homogeneous tangents.
+        K: segments per trajectory.
+        dT: segment duration, in (d/g)^1/2.
+        n_samples: samples per segment.
+        seed: trajectory r's random tangents use seed + r.
+        skip: segments left out at both ends of each horizon.
+        horizons: segment counts K' < K also reported (``by_horizon``).
+        progress: optional callable (r, elapsed seconds), after each trajectory.
+
+    Returns:
+        a dict like ``windowed_gradient``'s: ``value`` (in ``UNITS[observable]``),
+        ``value_err``, ``grad``, ``grad_err`` {name: float} (per radian for angles, per unit
+        for rho and J), ``T``, ``method`` ("nilss"), ``per_trajectory`` (gradients, tangent
+        and time-dilation parts, largest coefficient), ``by_horizon``, ``exponents`` (per
+        trajectory, from the QR factors), ``masked_max`` (the largest masked tangent
+        component), ``vnorm_max``, ``n_active_mean``, ``wall_s`` and ``states`` (the final
+        carries).
+    """
+    check_observable(observable, ENSEMBLE_OBSERVABLES)
+    wrt = check_wrt(wrt)
     t0 = time.perf_counter()
     recs, finals = [], []
     for r, s in enumerate(states):

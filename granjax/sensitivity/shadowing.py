@@ -4,7 +4,7 @@ Why not the plain gradient. The flowing pile is chaotic: a tangent (``jax.jvp``)
 through a whole run grows like exp(lambda t) (lambda = the largest Lyapunov exponent, measured
 by ``lyapunov`` below), so d<A>_T/dp of one trajectory of length T is dominated by a term
 ~ exp(lambda T) / T of random sign, although the derivative of the *ensemble* (or infinitely
-long) average is finite. ``benchmarks/sensitivity_chaos.py`` plots both.
+long) average is finite. ``benchmarks/studies/sensitivity_chaos.py`` plots both.
 
 The estimator (``windowed_gradient``). After a transient, the averaging time of each replica
 is cut into M consecutive windows of length tau. In each window the trajectory goes on as in
@@ -31,10 +31,10 @@ Two biases, both measured rather than assumed:
 
 The flow measure O (H_b, Q, v_top, Gamma_s) is a smooth function of the mean profile v (for
 a moving pile), so dO/dp = grad_v O(v) . dv/dp by the chain rule; H_b = 4 Q^2 / (3 E) here is
-exactly ``granjax.observables.flow_measures``'s (Eq. (8), Q = sum v_n, E = sum v_n^2), written
-traceably. Error bars: the spread over replicas of each replica's own estimate (its windows
-averaged; the chain rule linearised at the ensemble-mean profile), or for one replica the
-spread of batch means of its windows.
+``granjax.observables.flow_measures``'s (Eq. (8), Q = sum v_n, E = sum v_n^2), evaluated with
+``jax.numpy`` (``flow_observable``, from ``granjax.sensitivity.table``). Error bars: the spread
+over replicas of each replica's own estimate (its windows averaged; the chain rule linearised
+at the ensemble-mean profile), or for one replica the spread of batch means of its windows.
 
 Measured at N = 50, 18-22 deg (docs/sensitivity_chaotic.md): the windowed estimate agrees with
 the finite differences at equal horizon, but the flowing depth responds to phi over hundreds of
@@ -49,7 +49,6 @@ Units: derivatives per radian for angles (phi, phi_s), per unit of rho and J; ve
 
 from __future__ import annotations
 
-import functools
 import math
 import sys as _sys
 import time
@@ -57,75 +56,47 @@ import time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jax import lax
 import numpy as np
+from jax import lax
 
+from ..drivers import Carry, SimulationError, advance, advance_chunk, check_inputs, default_dtype, start
 from ..integrators import stickslip
-from ..drivers import SimulationError, Carry, advance, advance_chunk, check_inputs, start
+from ..observables import sem
 from ..params import Params, RunSpec, validate_finite
 from ..system import make_system
-from .core import PARAMETERS, _check_wrt, flow_measures
+from .table import (
+    ENSEMBLE_OBSERVABLES,
+    PARAMETERS,
+    as_float,
+    check_observable,
+    check_wrt,
+    flow_observable,
+    observable_fns,
+    with_values,
+)
 
-__all__ = ["OBSERVABLES", "PARAMETERS", "DEFAULT_STEPS", "flow_observable", "windowed_gradient",
-           "fd_gradient", "prepare_states", "finite_difference", "trajectory_gradient", "lyapunov"]
-
-OBSERVABLES = ("H_b", "Q", "v_top", "Gamma_s")
-"""Flow measures with a gradient (functions of the mean velocity profile). The parameters
-(``PARAMETERS``, radians for phi and phi_s) and the traceable measures are
-``granjax.sensitivity``'s."""
-
-
-def _dtype():
-    return jnp.result_type(float)
-
-
-# ------------------------------------------------------------------ traceable observables
-
-def flow_observable(name: str, v):
-    """Flow measure ``name`` of a mean velocity profile v (N,) (bottom layer first, (g d)^1/2),
-    traceable and differentiable: Q = sum v_n, H_b = 4 Q^2 / (3 E) with E = sum v_n^2 (0 for a
-    pile at rest, with zero gradient), v_top = v_N, Gamma_s = v_N - v_(N-1) (v_0 = 0); the
-    definitions of ``granjax.sensitivity.flow_measures``."""
-    _check_observable(name)
-    return flow_measures(v)[name]
-
-
-@functools.lru_cache(maxsize=None)
-def _observable_fns(name: str):
-    """(O, grad_v O) of ``flow_observable(name, .)``, jitted once per name."""
-    f = lambda v: flow_observable(name, v)
-    return jax.jit(f), jax.jit(jax.grad(f))
-
-
-def _check_observable(name):
-    if name not in OBSERVABLES:
-        raise ValueError(f"observable = {name!r} must be one of {', '.join(OBSERVABLES)}")
+__all__ = ["PARAMETERS", "DEFAULT_STEPS", "flow_observable", "windowed_gradient",
+           "fd_gradient", "prepare_states", "finite_difference", "trajectory_gradient", "lyapunov",
+           "segment", "dynamics", "raise_if_bad", "whole_steps"]
+# The observables these estimators support are ``granjax.sensitivity.ENSEMBLE_OBSERVABLES``
+# (H_b, Q, v_top, Gamma_s); the parameters ``PARAMETERS`` (radians for phi and phi_s); the
+# traceable measures (``flow_observable``) are ``granjax.sensitivity.table``'s.
 
 
 # ------------------------------------------------------------------ traced building blocks
 
-def _with(params: Params, wrt, vals) -> Params:
-    """``params`` with the fields named in ``wrt`` set to the (traced) values ``vals``."""
-    return params.replace(**{w: vals[i] for i, w in enumerate(wrt)})
-
-
-def _as_float(params: Params) -> Params:
-    c = lambda x: jnp.asarray(x, _dtype())
-    return Params(N=params.N, phi=c(params.phi), phi_s=c(params.phi_s), rho=c(params.rho),
-                  J=c(params.J))
-
-
 @eqx.filter_jit
 def _initial(params: Params, key, run: RunSpec) -> Carry:
     """The start of ``run`` (no transient)."""
-    return start(make_system(params, trap=run.model == "trap", dtype=_dtype()), key, run, "lax")
+    return start(make_system(params, trap=run.model == "trap", dtype=default_dtype()), key, run,
+                 "lax")
 
 
 @eqx.filter_jit
 def _prepare(params: Params, key, n_steps, run: RunSpec) -> Carry:
     """Random (or rest) start of ``run``, then ``n_steps`` grid steps: the state a replica of
     ``simulate`` has at the end of its transient."""
-    sys = make_system(params, trap=run.model == "trap", dtype=_dtype())
+    sys = make_system(params, trap=run.model == "trap", dtype=default_dtype())
     return _run_steps(sys, start(sys, key, run, "lax"), n_steps, run)
 
 
@@ -147,14 +118,27 @@ def _pieces(n: int, chunk: int) -> int:
     return m
 
 
-def _segment(params: Params, c: Carry, n_sub: int, sub_steps: int, run: RunSpec):
-    """Advance ``c`` by n_sub pieces of ``sub_steps`` grid steps under ``params``; returns the
-    final carry and the displacements at the n_sub + 1 piece boundaries (n_sub + 1, N).
+def segment(params: Params, c: Carry, n_sub: int, sub_steps: int, run: RunSpec):
+    """Advance ``c`` by n_sub pieces of ``sub_steps`` grid steps under ``params``, traceable.
 
     The quantities of the carry that depend on the parameters (the constrained inverse P, the
     accelerations, the held forces) are recomputed from ``params`` first, so that a tangent
-    started here sees them move with the parameters."""
-    sys = make_system(params, trap=run.model == "trap", dtype=_dtype())
+    started here (``jax.jvp`` with respect to ``params``) sees them move with the parameters.
+    Every loop is compiled once for any length (checked chunks of at most ``run.chunk``).
+
+    Args:
+        params: ``Params`` (radians for the angles; traced values allowed).
+        c: the driver's ``Carry`` of N layers (e.g. from ``prepare_states``).
+        n_sub: number of pieces (Python int).
+        sub_steps: grid steps of dt per piece (Python int).
+        run: ``RunSpec`` whose integration settings are used (``dynamics(run)``: dt, method,
+            model, catch tolerances, chunk).
+
+    Returns:
+        (carry after n_sub * sub_steps steps, displacements (n_sub + 1, N) of the N layers at
+        the n_sub + 1 piece boundaries, start included, in grain diameters d).
+    """
+    sys = make_system(params, trap=run.model == "trap", dtype=default_dtype())
     if run.method == "stickslip":
         c = eqx.tree_at(lambda x: x.st, c, stickslip.refresh(sys, c.st, "lax"))
     x0 = sys.displacement(c.st.theta, c.st.k)
@@ -175,25 +159,47 @@ def _window(params: Params, c: Carry, wrt, n_sub: int, sub_steps: int, run: RunS
     starts from zero at the window's start (forward mode, one tangent per parameter, the
     primal shared). Returns (carry, marks (n_sub + 1, N), tangents (len(wrt), n_sub + 1, N)).
     Compiled once per (N, wrt, n_sub, sub_steps): the number of windows is a Python loop."""
-    p0 = _as_float(params)
+    p0 = as_float(params)
     vals0 = jnp.stack([getattr(p0, w) for w in wrt])
     eye = jnp.eye(len(wrt), dtype=vals0.dtype)
-    f = lambda vals: _segment(_with(p0, wrt, vals), c, n_sub, sub_steps, run)
+    f = lambda vals: segment(with_values(p0, wrt, vals), c, n_sub, sub_steps, run)
     primal, tang = jax.vmap(lambda e: jax.jvp(f, (vals0,), (e,)), out_axes=(None, 0))(eye)
     return primal[0], primal[1], tang[1]
 
 
-def _dynamics(run: RunSpec) -> RunSpec:
-    """``run`` with only what the integration reads (dt, method, model, start, catch
-    tolerances, omega0, chunk); durations, replicas and seed reset, so that the compiled
-    functions (``run`` is a static argument) are shared by runs of any length."""
+def dynamics(run: RunSpec) -> RunSpec:
+    """``run`` with only what the integration reads, for use as a static argument.
+
+    Durations, replicas and seed are reset, so that the compiled functions (``run`` is a
+    static argument of ``eqx.filter_jit``) are shared by runs of any length.
+
+    Args:
+        run: ``RunSpec``.
+
+    Returns:
+        a ``RunSpec`` with ``run``'s dt, method, model, start, catch tolerances (v_catch,
+        theta_catch), omega0, chunk and batching; t_transient = t_average = 0, seed 0,
+        one replica, one batch.
+    """
     return RunSpec(dt=run.dt, t_transient=0.0, t_average=0.0, start=run.start, seed=0,
                    replicas=1, method=run.method, model=run.model, omega0=run.omega0,
                    v_catch=run.v_catch, theta_catch=run.theta_catch, batches=1, chunk=run.chunk,
                    batching=run.batching)
 
 
-def _raise_if_bad(c: Carry, params: Params, run: RunSpec, what: str):
+def raise_if_bad(c: Carry, params: Params, run: RunSpec, what: str) -> None:
+    """Raise if the run that ended in ``c`` blew up or stalled.
+
+    Args:
+        c: the driver's ``Carry`` at the end of a run (concrete, not traced).
+        params: ``Params`` of the run (radians; phi is named in the message, in degrees).
+        run: ``RunSpec`` of the run (its dt is named in the message).
+        what: the stage's name, the message's prefix (e.g. "transient").
+
+    Returns:
+        None. Raises ``SimulationError`` (with a smaller-dt hint) if the energy check
+        flagged the run or more than ``stickslip.MAX_ITER_PER_STEP`` events fell in one step.
+    """
     bad, stalled, t = bool(np.asarray(c.bad)), int(np.asarray(c.st.stalled)), float(np.asarray(c.st.t))
     if bad:
         raise SimulationError(f"{what}: the run at phi = {math.degrees(float(params.phi)):g} deg blew up "
@@ -203,12 +209,6 @@ def _raise_if_bad(c: Carry, params: Params, run: RunSpec, what: str):
                               f"{stickslip.MAX_ITER_PER_STEP} events per step. Use a smaller dt.")
 
 
-def _sem(x, axis=0):
-    x = np.asarray(x, float)
-    n = x.shape[axis]
-    return x.std(axis=axis, ddof=1) / math.sqrt(n) if n >= 2 else np.full(np.delete(x.shape, axis), np.nan)
-
-
 def _batch_means(x, n_batches: int = 10):
     """Means of up to ``n_batches`` contiguous batches of x along axis 0."""
     x = np.asarray(x, float)
@@ -216,7 +216,18 @@ def _batch_means(x, n_batches: int = 10):
     return np.stack([b.mean(0) for b in np.array_split(x, B, axis=0)])
 
 
-def _steps(run: RunSpec, duration: float, name: str) -> int:
+def whole_steps(run: RunSpec, duration: float, name: str) -> int:
+    """A duration as a whole number of grid steps.
+
+    Args:
+        run: ``RunSpec`` (its dt, in (d/g)^1/2).
+        duration: time, in (d/g)^1/2.
+        name: the duration's name in the error message.
+
+    Returns:
+        the number of steps n, n dt = duration (to 1e-9 relative). Raises ``ValueError`` if
+        ``duration`` is not a multiple of dt.
+    """
     n = run.n_steps(duration)
     if abs(n * run.dt - duration) > 1e-9 * max(1.0, duration):
         raise ValueError(f"{name} = {duration:g} must be a whole number of steps dt = {run.dt:g}")
@@ -238,7 +249,7 @@ def windowed_gradient(params: Params, run: RunSpec, observable: str = "H_b", wrt
             ``replicas`` (independent random starts, replica r seeded by ``fold_in(key, r)`` as
             in ``simulate``), ``seed`` (when ``key`` is None), ``method`` (``"stickslip"``;
             ``"naive"`` runs, but its tangent has no saltation term at the traps), ``model``.
-        observable: one of ``OBSERVABLES``: "H_b", "Q", "v_top", "Gamma_s".
+        observable: one of ``ENSEMBLE_OBSERVABLES``: "H_b", "Q", "v_top", "Gamma_s".
         wrt: names from ``PARAMETERS`` ("phi", "rho", "J", "phi_s"); angles per radian.
         key: a ``jax.random`` key (default ``PRNGKey(run.seed)``).
         tau: window length (time units), a multiple of n_sub * dt. The tangent is restarted
@@ -250,32 +261,33 @@ def windowed_gradient(params: Params, run: RunSpec, observable: str = "H_b", wrt
             ``diagnostics["states"]``): the transient is then skipped and these are continued.
         return_states: put the final state of every replica in ``diagnostics["states"]`` (to
             continue the run; not JSON-serialisable). Off by default.
-        extra_observables: more names from ``OBSERVABLES``, estimated from the same tangents
+        extra_observables: more names from ``ENSEMBLE_OBSERVABLES``, estimated from the same tangents
             (no extra simulation): ``diagnostics["others"][name]`` holds their value, grad,
             grad_err and by_tau.
         progress: print one line per replica on stderr.
 
-    Returns a dict: ``value`` (observable of the ensemble-mean profile over all windows),
-    ``value_err``, ``grad`` {name: float}, ``grad_err`` {name: float} (one standard error),
-    ``method`` ("windowed-tangent"), ``error_source``, ``observable``, ``wrt``, ``units``,
-    ``v_mean`` (N,),
-    ``dv_dp`` {name: (N,)} (lists) and ``diagnostics`` (tau, lags, ``by_tau``,
-    ``tangent_growth``, replicas, windows, wall time; ``states`` if asked). Everything but
-    ``states`` is plain Python (JSON-ready).
+    Returns:
+        a dict: ``value`` (observable of the ensemble-mean profile over all windows, in
+        ``UNITS[observable]``), ``value_err``, ``grad`` {name: float} (per radian for the
+        angles, per unit for rho and J), ``grad_err`` {name: float} (one standard error),
+        ``method`` ("windowed-tangent"), ``error_source``, ``observable``, ``wrt``, ``units``,
+        ``v_mean`` (N,) ((g d)^1/2), ``dv_dp`` {name: (N,)} (lists) and ``diagnostics`` (tau,
+        lags, ``by_tau``, ``tangent_growth``, replicas, windows, wall time; ``states`` if
+        asked). Everything but ``states`` is plain Python (JSON-ready).
 
     Bias: a window of length tau measures the response to the parameter change only up to lag
     tau (see the module docstring); check ``by_tau`` has levelled off before trusting ``grad``.
     """
-    _check_observable(observable)
+    check_observable(observable, ENSEMBLE_OBSERVABLES)
     for o in extra_observables:
-        _check_observable(o)
-    wrt = _check_wrt(wrt)
+        check_observable(o, ENSEMBLE_OBSERVABLES)
+    wrt = check_wrt(wrt)
     if np.ndim(params.phi) != 0:
         raise ValueError("windowed_gradient takes one parameter set (scalar phi)")
     validate_finite("tau", tau, 0.0, None, lo_open=True)
     if not isinstance(n_sub, (int, np.integer)) or isinstance(n_sub, bool) or n_sub < 1:
         raise ValueError(f"n_sub = {n_sub!r} must be an integer >= 1")
-    n_tau = _steps(run, tau, "tau")
+    n_tau = whole_steps(run, tau, "tau")
     if n_tau % n_sub:
         raise ValueError(f"tau = {tau:g} ({n_tau} steps) must be a multiple of n_sub * dt = "
                          f"{n_sub} x {run.dt:g}")
@@ -290,10 +302,10 @@ def windowed_gradient(params: Params, run: RunSpec, observable: str = "H_b", wrt
     if states is not None and len(states) != run.replicas:
         raise ValueError(f"states has {len(states)} entries for {run.replicas} replicas")
     check_inputs(params, run)
-    p = _as_float(params)
+    p = as_float(params)
     key = jax.random.PRNGKey(run.seed) if key is None else key
     n_tr = jnp.asarray(run.n_steps(run.t_transient))
-    dyn = _dynamics(run)
+    dyn = dynamics(run)
 
     t0 = time.perf_counter()
     marks, tangs, finals = [], [], []
@@ -305,13 +317,13 @@ def windowed_gradient(params: Params, run: RunSpec, observable: str = "H_b", wrt
         else:
             c = _prepare(p, jax.random.fold_in(key, r), n_tr, dyn)
         if states is None:
-            _raise_if_bad(c, params, run, "transient")
+            raise_if_bad(c, params, run, "transient")
         m, tg = [], []
         for _ in range(n_windows):
             c, mw, tw = _window(p, c, wrt, n_sub, sub_steps, dyn)
             m.append(mw)
             tg.append(tw)
-        _raise_if_bad(c, params, run, "windows")
+        raise_if_bad(c, params, run, "windows")
         m, tg = np.stack([np.asarray(x) for x in m]), np.stack([np.asarray(x) for x in tg])
         if not np.all(np.isfinite(tg)):
             raise SimulationError("the windowed tangent became non-finite: use a shorter tau")
@@ -345,7 +357,7 @@ def _assemble(marks, tangs, observable, wrt, tau, n_sub, j_spin, run, wall):
     disp = (marks[:, :, -1] - marks[:, :, 0])  # (R, M, N)
     v_rep = np.cumsum(disp.sum(1) / T, axis=-1)  # (R, N)
     v_mean = v_rep.mean(0)
-    obs, dobs = _observable_fns(observable)
+    obs, dobs = observable_fns(observable)
     value = float(obs(jnp.asarray(v_mean)))
     gO = np.asarray(dobs(jnp.asarray(v_mean)))  # (N,)
     per_rep_val = np.array([float(obs(jnp.asarray(v))) for v in v_rep])
@@ -363,7 +375,7 @@ def _assemble(marks, tangs, observable, wrt, tau, n_sub, j_spin, run, wall):
             units = g_win.mean(1)  # (R, P)
         else:
             units = _batch_means(g_win[0])  # (B, P)
-        res = (units.mean(0), _sem(units, 0), dv.mean((0, 1)))
+        res = (units.mean(0), sem(units, 0), dv.mean((0, 1)))
         return res + (units,) if with_units else res
 
     g, ge, dv_mean, g_units = reduce(estimate(j_spin, n_sub), with_units=True)
@@ -380,12 +392,12 @@ def _assemble(marks, tangs, observable, wrt, tau, n_sub, j_spin, run, wall):
     growth = np.sqrt(np.mean(tangs ** 2, axis=(0, 1, 4)))  # (P, n_sub + 1): rms tangent of x
 
     if R >= 2:
-        value_err = float(_sem(per_rep_val))
+        value_err = float(sem(per_rep_val))
         err_source = f"{R} replicas"
     else:
         bm = _batch_means(disp[0])  # (B, N) mean window displacement per batch
         vals = [float(obs(jnp.asarray(np.cumsum(b / tau)))) for b in bm]
-        value_err = float(_sem(np.asarray(vals))) if len(vals) >= 2 else float("nan")
+        value_err = float(sem(np.asarray(vals))) if len(vals) >= 2 else float("nan")
         err_source = f"{len(vals)} batch means of {M} windows (one replica)"
     units = {w: ("per radian" if w in ("phi", "phi_s") else "per unit") for w in wrt}
     return dict(
@@ -410,7 +422,7 @@ def _assemble(marks, tangs, observable, wrt, tau, n_sub, j_spin, run, wall):
 def _shallow_start(sys, key, run: RunSpec, flowing: int) -> Carry:
     """The top ``flowing`` layers random as in ``RunSpec.start = "random"``, the others held
     at rest in their traps (theta = -phi_s)."""
-    N, dtype = sys.N, _dtype()
+    N, dtype = sys.N, default_dtype()
     k1, k2 = jax.random.split(key)
     top = jnp.arange(N) >= N - flowing
     theta = jnp.where(top, jax.random.uniform(k1, (N,), dtype, -1.0, 1.0) * sys.phi_s, -sys.phi_s)
@@ -422,30 +434,46 @@ def _shallow_start(sys, key, run: RunSpec, flowing: int) -> Carry:
 
 @eqx.filter_jit
 def _prepare_shallow(params: Params, key, n_steps, flowing: int, run: RunSpec) -> Carry:
-    sys = make_system(params, trap=run.model == "trap", dtype=_dtype())
+    sys = make_system(params, trap=run.model == "trap", dtype=default_dtype())
     return _run_steps(sys, _shallow_start(sys, key, run, flowing), n_steps, run)
 
 
 @eqx.filter_jit
 def _continue(params: Params, c: Carry, n_steps, run: RunSpec) -> Carry:
-    sys = make_system(params, trap=run.model == "trap", dtype=_dtype())
+    sys = make_system(params, trap=run.model == "trap", dtype=default_dtype())
     return _run_steps(sys, c, n_steps, run)
 
 
 def prepare_states(params: Params, run: RunSpec, *, mothers: int, per_mother: int,
                    spacing: float, key=None, flowing: int | None = None) -> list:
-    """An ensemble of ``mothers * per_mother`` replica states on (or near) the attractor at
-    ``params``: each mother starts at random (``run.start``) or, with ``flowing`` = H0, with
-    only its top H0 layers random and the others held in their traps (a shallow start, which
-    relaxes faster to the shallow flows of phi < phi_c than a pile moving over its whole
-    depth), runs ``run.t_transient``, and then gives one state every ``spacing`` time units.
-    Cheaper than ``mothers * per_mother`` independent transients; the states of one mother are
-    correlated over the flow's slow times (check the per-replica values)."""
+    """An ensemble of ``mothers * per_mother`` replica states on (or near) the attractor.
+
+    Each mother starts at random (``run.start``) or, with ``flowing`` = H0, with only its top
+    H0 layers random and the others held in their traps (a shallow start, which relaxes faster
+    to the shallow flows of phi < phi_c than a pile moving over its whole depth), runs
+    ``run.t_transient``, and then gives one state every ``spacing`` time units. Cheaper than
+    ``mothers * per_mother`` independent transients; the states of one mother are correlated
+    over the flow's slow times (check the per-replica values).
+
+    Args:
+        params: ``Params`` (radians), one parameter set.
+        run: ``RunSpec`` (dt, t_transient in (d/g)^1/2, start, seed, integrator settings).
+        mothers: number of independent starts (mother m seeded by ``fold_in(key, m)``).
+        per_mother: states taken from each mother.
+        spacing: time between two states of one mother, in (d/g)^1/2 (a multiple of dt;
+            0: the state at the end of the transient, once per mother).
+        key: a ``jax.random`` key (default ``PRNGKey(run.seed)``).
+        flowing: H0, the number of top layers started at random (None: the whole pile).
+
+    Returns:
+        list of ``mothers * per_mother`` driver carries (``granjax.drivers.Carry``, N layers),
+        mother by mother. Raises ``SimulationError`` if a run blows up or stalls.
+    """
     key = jax.random.PRNGKey(run.seed) if key is None else key
-    p = _as_float(params)
+    p = as_float(params)
     n_tr = jnp.asarray(run.n_steps(run.t_transient))
-    n_sp = jnp.asarray(_steps(run, spacing, "spacing"))
-    dyn = _dynamics(run)
+    n_sp = jnp.asarray(whole_steps(run, spacing, "spacing"))
+    dyn = dynamics(run)
     out = []
     for m in range(mothers):
         km = jax.random.fold_in(key, m)
@@ -453,22 +481,24 @@ def prepare_states(params: Params, run: RunSpec, *, mothers: int, per_mother: in
              else _prepare_shallow(p, km, n_tr, int(flowing), dyn))
         for _ in range(per_mother):
             c = _continue(p, c, n_sp, dyn)
-            _raise_if_bad(c, params, run, "prepare_states")
+            raise_if_bad(c, params, run, "prepare_states")
             out.append(c)
     return out
 
 
 @eqx.filter_jit
 def _branch(params: Params, c: Carry, n_sub: int, sub_steps: int, run: RunSpec):
-    return _segment(_as_float(params), c, n_sub, sub_steps, run)
+    return segment(as_float(params), c, n_sub, sub_steps, run)
 
 
 def finite_difference(params: Params, states, run: RunSpec, observable: str = "H_b",
                       wrt: str = "phi", h: float = 0.0174533, *, T: float = 100.0,
                       n_sub: int = 100) -> dict:
-    """Central finite difference of the ensemble mean with common random numbers: every state
-    of ``states`` is run for T at ``params`` with ``wrt`` -h and +h (the same state, the same
-    step: the two branches differ by the parameter only). At each horizon t_j = j T / n_sub:
+    """Central finite difference of the ensemble mean with common random numbers.
+
+    Every state of ``states`` is run for T at ``params`` with ``wrt`` -h and +h (the same
+    state, the same step: the two branches differ by the parameter only). At each horizon
+    t_j = j T / n_sub:
 
         FD(t_j) = [O(mean_r v_r^+(t_j)) - O(mean_r v_r^-(t_j))] / (2 h)
 
@@ -476,29 +506,44 @@ def finite_difference(params: Params, states, run: RunSpec, observable: str = "H
     the replicas' spread of grad_v O(v0) . (v_r^+ - v_r^-) / (2 h) (v0 the two branches' mean).
     This is the same quantity the windowed tangent estimates at tau = t_j, with a finite step
     instead of a tangent. ``fd_late``: the same over [t_j / 2, t_j] only (the late response).
-    Units: per radian (angles) or per unit (rho, J). h in those units.
 
-    ``observable`` may be a tuple of names: the branches are run once and a dict
-    {name: result} is returned. Each result also has ``fd_replicas`` and ``fd_late_replicas``
-    (the replicas' linearised differences at the last horizon, e.g. for error bars by groups
-    of correlated replicas)."""
+    Args:
+        params: ``Params`` (radians), one parameter set.
+        states: list of R prepared carries (``prepare_states``).
+        run: ``RunSpec`` (dt and the integrator settings; its durations are not used).
+        observable: one of ``ENSEMBLE_OBSERVABLES``, or a tuple of them (the branches are then
+            run once for all).
+        wrt: one name from ``PARAMETERS``.
+        h: the step, in radians for the angles, per unit for rho and J (default 1 deg).
+        T: horizon, in (d/g)^1/2 (a multiple of n_sub * dt).
+        n_sub: number of horizons t_j.
+
+    Returns:
+        a dict (for a tuple of observables: {name: dict}): ``times`` (n_sub,) in (d/g)^1/2,
+        ``fd``, ``fd_err``, ``value`` (n_sub,) (FD, its standard error, the observable of the
+        branches' mean) over [0, t_j], ``fd_late``, ``fd_late_err``, ``value_late`` (n_sub,)
+        the same over [t_j / 2, t_j] (NaN at j = 1), ``value_late_err_last``, ``wrt``, ``h``,
+        ``replicas``, ``observable``, and ``fd_replicas``, ``fd_late_replicas`` (R,) (the
+        replicas' linearised differences at the last horizon, e.g. for error bars by groups
+        of correlated replicas). Derivatives per radian (angles) or per unit (rho, J).
+    """
     names = (observable,) if isinstance(observable, str) else tuple(observable)
     for o in names:
-        _check_observable(o)
-    (w,) = _check_wrt((wrt,))
+        check_observable(o, ENSEMBLE_OBSERVABLES)
+    (w,) = check_wrt((wrt,))
     validate_finite("h", h, 0.0, None, lo_open=True)
-    n = _steps(run, T, "T")
+    n = whole_steps(run, T, "T")
     if n % n_sub:
         raise ValueError(f"T = {T:g} ({n} steps) must be a multiple of n_sub = {n_sub}")
-    p = _as_float(params)
+    p = as_float(params)
     x0 = getattr(p, w)
     branches = {}
     for sgn in (-1, 1):
         q = p.replace(**{w: x0 + sgn * h})
         ms = []
         for c in states:
-            cc, m = _branch(q, c, n_sub, n // n_sub, _dynamics(run))
-            _raise_if_bad(cc, q, run, "finite_difference")
+            cc, m = _branch(q, c, n_sub, n // n_sub, dynamics(run))
+            raise_if_bad(cc, q, run, "finite_difference")
             ms.append(np.asarray(m))
         branches[sgn] = np.stack(ms)  # (R, n_sub + 1, N)
     times = np.arange(1, n_sub + 1) * T / n_sub
@@ -509,7 +554,7 @@ def finite_difference(params: Params, states, run: RunSpec, observable: str = "H
 def _fd_from_branches(branches, observable, w, h, T, n_sub, times):
     """``finite_difference``'s result for one observable from the branch marks {-1, +1}:
     arrays (R, n_sub + 1, N) of displacements at the horizons 0, T / n_sub, ..., T."""
-    obs, dobs = _observable_fns(observable)
+    obs, dobs = observable_fns(observable)
     R = branches[1].shape[0]
 
     def over(a: int, b: int):
@@ -520,7 +565,7 @@ def _fd_from_branches(branches, observable, w, h, T, n_sub, times):
         v0 = 0.5 * (vp.mean(0) + vm.mean(0))
         fd = (float(obs(jnp.asarray(vp.mean(0)))) - float(obs(jnp.asarray(vm.mean(0))))) / (2 * h)
         d = (vp - vm) @ np.asarray(dobs(jnp.asarray(v0))) / (2 * h)
-        return fd, (float(_sem(d)) if R >= 2 else float("nan")), float(obs(jnp.asarray(v0))), d
+        return fd, (float(sem(d)) if R >= 2 else float("nan")), float(obs(jnp.asarray(v0))), d
 
     whole = [over(0, j) for j in range(1, n_sub + 1)]
     d_last = whole[-1][3]
@@ -533,7 +578,7 @@ def _fd_from_branches(branches, observable, w, h, T, n_sub, times):
     a, b = n_sub // 2, n_sub
     span = (b - a) * T / n_sub
     v_r = 0.5 * sum(np.cumsum((branches[g][:, b] - branches[g][:, a]) / span, axis=-1) for g in (-1, 1))
-    last_err = float(_sem([float(obs(jnp.asarray(v))) for v in v_r])) if R >= 2 and b > a else float("nan")
+    last_err = float(sem([float(obs(jnp.asarray(v))) for v in v_r])) if R >= 2 and b > a else float("nan")
     return dict(times=times, fd=whole[:, 0], fd_err=whole[:, 1], value=whole[:, 2],
                 fd_late=late[:, 0], fd_late_err=late[:, 1], value_late=late[:, 2],
                 value_late_err_last=last_err, wrt=w, h=float(h), replicas=R, observable=observable,
@@ -555,18 +600,35 @@ def fd_gradient(params: Params, run: RunSpec, observable: str = "H_b", wrt=("phi
     response is slower than the tangent's predictability time (the N = 50 pile at 18-22 deg).
 
     ``run.replicas`` independent replicas (random start, or with ``flowing`` = H0 the shallow
-    start of ``prepare_states``), ``run.t_transient`` at ``params``; then each replica's state is
-    run for ``run.t_average`` at p - h and p + h (the same state for both branches), and the
+    start of ``prepare_states``), ``run.t_transient`` at ``params``; then each replica's state
+    is run for ``run.t_average`` at p - h and p + h (the same state for both branches), and the
     derivative is read over the **second half** of that horizon (the first half lets the pile
     adjust to the new parameter: its response builds up over hundreds of time units at
-    N = 50). ``h``: {name: step} (default ``DEFAULT_STEPS``; radians for angles). ``states``:
-    prepared replica states instead of the transient. Returns the dict of
-    ``windowed_gradient`` (``value`` over the second half, averaged over both branches,
-    ``grad``, ``grad_err``, ``method`` = "ensemble-fd", ``diagnostics`` with the full FD
-    against the horizon). Bias: O(h^2) truncation, plus the part of the response slower than
-    t_average / 2 (read ``diagnostics["fd"][name]["fd_late"]`` against the horizon)."""
-    _check_observable(observable)
-    wrt = _check_wrt(wrt)
+    N = 50). Bias: O(h^2) truncation, plus the part of the response slower than
+    t_average / 2 (read ``diagnostics["fd"][name]["fd_late"]`` against the horizon).
+
+    Args:
+        params: ``Params`` (radians), one parameter set.
+        run: ``RunSpec`` (dt; t_transient and t_average in (d/g)^1/2, t_average a multiple of
+            n_sub * dt; replicas; seed).
+        observable: one of ``ENSEMBLE_OBSERVABLES``.
+        wrt: names from ``PARAMETERS`` (a sequence or "phi,rho").
+        key: a ``jax.random`` key (default ``PRNGKey(run.seed)``).
+        h: {name: step} (default ``DEFAULT_STEPS``; radians for angles, per unit for rho, J).
+        states: ``run.replicas`` prepared replica states instead of the transient.
+        flowing: H0 of the shallow start (``prepare_states``; None: the whole pile random).
+        n_sub: horizons recorded (even, >= 2).
+
+    Returns:
+        the dict of ``windowed_gradient``: ``value`` (over the second half, averaged over both
+        branches, in ``UNITS[observable]``), ``value_err``, ``grad`` and ``grad_err``
+        {name: float} (per radian for the angles, per unit for rho and J), ``method``
+        ("ensemble-fd"), ``observable``, ``wrt``, ``units``, ``error_source`` and
+        ``diagnostics`` (T, window, replicas, steps, the full FD against the horizon ``fd``,
+        wall_s).
+    """
+    check_observable(observable, ENSEMBLE_OBSERVABLES)
+    wrt = check_wrt(wrt)
     steps = dict(DEFAULT_STEPS, **(h or {}))
     for w in wrt:
         validate_finite(f"h[{w}]", steps[w], 0.0, None, lo_open=True)
@@ -609,17 +671,30 @@ def trajectory_gradient(params: Params, state: Carry, run: RunSpec, observable: 
     t_j = j T / n_sub. For a chaotic flow this grows like exp(lambda t) / t: it is the quantity
     that is *not* a valid estimate of the ensemble derivative (kept to show it).
 
-    Returns dict(times (n_sub,), value (n_sub,), grad {name: (n_sub,)})."""
-    _check_observable(observable)
-    wrt = _check_wrt(wrt)
-    n = _steps(run, T, "T")
+    Args:
+        params: ``Params`` (radians), one parameter set.
+        state: a prepared carry (``prepare_states``).
+        run: ``RunSpec`` (dt and the integrator settings).
+        observable: one of ``ENSEMBLE_OBSERVABLES``.
+        wrt: names from ``PARAMETERS``.
+        T: horizon, in (d/g)^1/2 (a multiple of n_sub * dt).
+        n_sub: number of times t_j.
+
+    Returns:
+        dict(times (n_sub,) in (d/g)^1/2, value (n_sub,) in ``UNITS[observable]``,
+        grad {name: (n_sub,)} (per radian for the angles, per unit for rho and J),
+        state (the carry at T)).
+    """
+    check_observable(observable, ENSEMBLE_OBSERVABLES)
+    wrt = check_wrt(wrt)
+    n = whole_steps(run, T, "T")
     if n % n_sub:
         raise ValueError(f"T = {T:g} must be a multiple of n_sub * dt")
-    c, marks, tang = _window(_as_float(params), state, wrt, n_sub, n // n_sub, _dynamics(run))
-    _raise_if_bad(c, params, run, "trajectory_gradient")
+    c, marks, tang = _window(as_float(params), state, wrt, n_sub, n // n_sub, dynamics(run))
+    raise_if_bad(c, params, run, "trajectory_gradient")
     marks, tang = np.asarray(marks), np.asarray(tang)
     times = np.arange(1, n_sub + 1) * T / n_sub
-    obs, dobs = _observable_fns(observable)
+    obs, dobs = observable_fns(observable)
     vals, grads = [], {w: [] for w in wrt}
     for j, t in enumerate(times, start=1):
         v = jnp.asarray(np.cumsum((marks[j] - marks[0]) / t))
@@ -637,7 +712,7 @@ def trajectory_gradient(params: Params, state: Carry, run: RunSpec, observable: 
 def _state_jvp(params: Params, c: Carry, dth, dom, n_steps: int, run: RunSpec):
     """Advance ``c`` by n_steps with the tangent (dth, dom) of the free layers' angles and
     velocities; returns the new carry and the tangent at its end."""
-    sys = make_system(_as_float(params), trap=run.model == "trap", dtype=_dtype())
+    sys = make_system(as_float(params), trap=run.model == "trap", dtype=default_dtype())
     free = ~c.st.held
 
     def f(th, om):
@@ -658,32 +733,45 @@ def lyapunov(params: Params, state: Carry, run: RunSpec, *, T: float = 50.0,
     (Benettin: carried by ``jax.jvp`` through the stick-slip integrator, saltation at the traps
     included, renormalised every ``renorm`` time units), from a prepared ``state``.
 
-    Returns dict(lyapunov (float, mean log growth rate), lyapunov_err (standard error of the
-    per-segment rates / sqrt(segments); segments are correlated, so indicative), log_growth
-    (cumulative log of the tangent norm at each renormalisation), times, state)."""
-    n = _steps(run, renorm, "renorm")
+    Args:
+        params: ``Params`` (radians), one parameter set.
+        state: a prepared carry (``prepare_states``).
+        run: ``RunSpec`` (dt, seed, the integrator settings).
+        T: duration, in (d/g)^1/2 (at least two renormalisation intervals).
+        renorm: renormalisation interval, in (d/g)^1/2 (a multiple of dt).
+        key: a ``jax.random`` key for the initial tangent (default ``PRNGKey(run.seed + 1)``).
+
+    Returns:
+        dict(lyapunov (float, mean log growth rate, per (d/g)^1/2), lyapunov_err (standard
+        error of the per-segment rates / sqrt(segments); segments are correlated, so
+        indicative), log_growth (segs,) (cumulative log of the tangent norm at each
+        renormalisation), times (segs,) in (d/g)^1/2, state (the final carry)).
+        Raises ``SimulationError`` if the run blows up or the tangent becomes zero or
+        non-finite.
+    """
+    n = whole_steps(run, renorm, "renorm")
     segs = int(round(T / renorm))
     if segs < 2:
         raise ValueError(f"T = {T:g} must hold at least two renormalisation intervals of {renorm:g}")
     key = jax.random.PRNGKey(run.seed + 1) if key is None else key
     k1, k2 = jax.random.split(key)
     N = params.N
-    dth = jax.random.normal(k1, (N,), _dtype())
-    dom = jax.random.normal(k2, (N,), _dtype())
-    p = _as_float(params)
+    dth = jax.random.normal(k1, (N,), default_dtype())
+    dom = jax.random.normal(k2, (N,), default_dtype())
+    p = as_float(params)
     c = state
     rates = []
     for _ in range(segs):
         nrm = jnp.sqrt(jnp.sum(dth ** 2 + dom ** 2))
         dth, dom = dth / nrm, dom / nrm
-        c, dth, dom = _state_jvp(p, c, dth, dom, n, _dynamics(run))
-        _raise_if_bad(c, params, run, "lyapunov")
+        c, dth, dom = _state_jvp(p, c, dth, dom, n, dynamics(run))
+        raise_if_bad(c, params, run, "lyapunov")
         g = float(jnp.sqrt(jnp.sum(dth ** 2 + dom ** 2)))
         if not math.isfinite(g) or g == 0.0:
             raise SimulationError(f"the tangent became {'zero' if g == 0 else 'non-finite'}: "
                                   "use a shorter renorm")
         rates.append(math.log(g) / renorm)
     rates = np.asarray(rates)
-    return dict(lyapunov=float(rates.mean()), lyapunov_err=float(_sem(rates)),
+    return dict(lyapunov=float(rates.mean()), lyapunov_err=float(sem(rates)),
                 log_growth=np.cumsum(rates * renorm), times=np.arange(1, segs + 1) * renorm,
                 state=c)

@@ -2,7 +2,7 @@
 estimator (``granjax.sensitivity.shadowing.windowed_gradient``) and central finite differences of the
 ensemble mean with common random numbers.
 
-``python -m benchmarks.sensitivity_chaos [--quick] [--out docs/benchmarks] [--replicas R] ...``
+``python -m benchmarks.studies.sensitivity_chaos [--quick] [--out docs/benchmarks] [--replicas R] ...``
 
 For each angle (N = 50, phi in {18, 20, 22} deg, reference case otherwise):
 
@@ -33,7 +33,10 @@ import time
 
 import numpy as np
 
-from .common import environment, fmt, log, loadavg, study_parser, write_outputs
+from ..common import environment, fmt, loadavg, log, study_parser, write_outputs
+
+MODULE = "benchmarks.studies.sensitivity_chaos"
+"""This study's own command is ``python -m MODULE``."""
 
 FULL = dict(N=50, phis=[18.0, 20.0, 22.0], dt=0.01, mothers=8, per_mother=8, spacing=25.0,
             t_transient=1000.0, flowing=12, tau=10.0, n_sub=10, windows=4,
@@ -53,7 +56,7 @@ def prepared_ensemble(cfg, phi_deg, t_average, sh, Params, RunSpec):
     """The ensemble of one angle: mothers x per_mother states near the stationary flow.
 
     Returns (params, run, states, out) with out = {phi, replicas, prepare_s}; shared by this
-    study and `benchmarks.nilss`, so both validate against the same kind of ensemble.
+    study and `benchmarks.studies.nilss`, so both validate against the same kind of ensemble.
     """
     p = Params.from_degrees(N=cfg["N"], phi=phi_deg)
     R = cfg["mothers"] * cfg["per_mother"]
@@ -142,7 +145,7 @@ def _compare(cfg, out) -> list[dict]:
     return rows
 
 
-def _growth(cfg, states, p, run, sh):
+def trajectory_growth(cfg, states, p, run, sh):
     """|d H_b(<v>_T)/dphi| of single trajectories, tangent zero at their start, vs T."""
     T, n = cfg["growth_T"], int(round(cfg["growth_T"]))
     n = max(2, min(n, 60))
@@ -258,13 +261,12 @@ def _markdown(cfg, angles, growth, png, quick) -> str:
 def run(quick: bool, out_dir: str, overrides: dict | None = None, long: bool = False) -> dict:
     import jax
     jax.config.update("jax_enable_x64", True)
-    from granjax.sensitivity import shadowing as sh
     from granjax.params import Params, RunSpec
+    from granjax.sensitivity import shadowing as sh
 
     cfg = dict(QUICK if quick else (LONG if long else FULL))
     cfg.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    env = environment()
-    env["command"] = _command()
+    env = environment(MODULE)
     name = "sensitivity_chaos_quick" if quick else ("sensitivity_chaos_long" if long else "sensitivity_chaos")
     png_name = "sensitivity_growth_quick.png" if quick else "sensitivity_growth.png"
     log(f"sensitivity_chaos: {cfg}")
@@ -274,7 +276,7 @@ def run(quick: bool, out_dir: str, overrides: dict | None = None, long: bool = F
         a, states, p, run_ = _angle(cfg, phi, sh, Params, RunSpec)
         angles.append(a)
         if cfg.get("growth_phi") is not None and abs(phi - cfg["growth_phi"]) < 1e-9:
-            growth = _growth(cfg, states, p, run_, sh)
+            growth = trajectory_growth(cfg, states, p, run_, sh)
             growth_angle = a
         payload = dict(config=cfg, angles=angles, growth=growth, partial=True)
         write_outputs(out_dir, name, env, payload, "partial run\n\n@@ENV@@\n")
@@ -306,13 +308,12 @@ def _group_sem(x, size):
 def run_observables(out_dir: str, overrides: dict | None = None) -> dict:
     import jax
     jax.config.update("jax_enable_x64", True)
-    from granjax.sensitivity import shadowing as sh
     from granjax.params import Params, RunSpec
+    from granjax.sensitivity import shadowing as sh
 
     cfg = dict(OBS)
     cfg.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    env = environment()
-    env["command"] = _command()
+    env = environment(MODULE)
     log(f"sensitivity_chaos --observables: {cfg}")
     t_start = time.perf_counter()
     phi = cfg["phis"][0]
@@ -385,16 +386,12 @@ def run_observables(out_dir: str, overrides: dict | None = None) -> dict:
     return payload
 
 
-def _command() -> str:
-    import shlex
-    return "python -m benchmarks.sensitivity_chaos " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-
-
 def render(json_path: str, command: str | None = None) -> None:
     """Re-write the markdown and the plot of a finished run from its JSON (no simulation)."""
     import json
     from pathlib import Path
-    from .common import env_markdown
+
+    from ..common import env_markdown
     jp = Path(json_path)
     d = json.loads(jp.read_text())
     env, cfg, angles, growth = d["environment"], d["config"], d["angles"], d["growth"]
@@ -411,12 +408,12 @@ def render(json_path: str, command: str | None = None) -> None:
         "\nTotal wall time not recorded: the JSON is the one written after the last angle "
         "(marked partial), complete in its data.\n")
     md = md.replace("@@ENV@@", env_markdown(env) + f"\n- re-rendered from `{jp.name}` by `python -m "
-                    f"benchmarks.sensitivity_chaos --render {jp}` (no simulation)")
+                    f"{MODULE} --render {jp}` (no simulation)")
     jp.with_suffix(".md").write_text(md)
 
 
 def main(argv=None) -> int:
-    ap = study_parser("python -m benchmarks.sensitivity_chaos", __doc__,
+    ap = study_parser(f"python -m {MODULE}", __doc__,
                       "N = 8, seconds of simulation")
     ap.add_argument("--command", default=None, help="with --render: the command that made the JSON")
     ap.add_argument("--observables", action="store_true",

@@ -19,10 +19,10 @@ import time
 
 import numpy as np
 
+from granjax import SimulationError, simulate
 from granjax.params import Params, RunSpec, dt_stability_limit
-from granjax.drivers import SimulationError, simulate
 
-from .common import environment, fmt, log, write_outputs
+from ..common import environment, fmt, log, write_outputs
 
 FULL = dict(N=50, phi=20.0, dts=[0.02, 0.01], replicas=8, t_transient=2000.0, t_average=4000.0,
             seed=0, batches=10)

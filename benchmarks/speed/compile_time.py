@@ -29,10 +29,10 @@ import jax
 import numpy as np
 
 import granjax
-from granjax.params import Params, RunSpec, dt_stability_limit
 from granjax import ramp as _ramp
+from granjax.params import Params, RunSpec, dt_stability_limit
 
-from .common import environment, log, write_outputs
+from ..common import environment, log, write_outputs
 
 FULL = dict(simulate_Ns=[10, 50, 200], sweep_N=50, sweep_batches=[1, 16, 256], ramp_Ns=[10, 50],
             methods=["stickslip", "naive"], t_run=0.5)

@@ -31,15 +31,13 @@ import time
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jax import lax
 import numpy as np
 
-from granjax import drivers
-from granjax.integrators import naive, stickslip
+from granjax import SimulationError, internal
 from granjax.params import Params, RunSpec
 from granjax.system import make_system
 
-from .common import block, environment, fmt, log, write_outputs
+from ..common import block, environment, fmt, log, to_naive, write_outputs
 
 FULL = dict(N=50, phi=24.0, dt=0.01, replicas=4, t_transient=500.0, segments=400, tau=1.0,
             skip=20, seed=0, blocks=4, naive=True, dt_check=0.005, one_grain=True)
@@ -59,10 +57,10 @@ def _piece_fn(sys, st, th, om, n_steps, dt, method: str):
     s = eqx.tree_at(lambda x: (x.theta, x.omega), st, (th, om))
     run = RunSpec()
     if method == "stickslip":
-        s = stickslip.refresh(sys, s)  # acc, react, P from the (perturbed) start
-        s = stickslip.advance(sys, s, n_steps, dt, run.v_catch, "lax", theta_catch=run.theta_catch)
+        s = internal.stickslip_refresh(sys, s)  # acc, react, P from the (perturbed) start
+        s = internal.stickslip_advance(sys, s, n_steps, dt, run.v_catch, "lax", theta_catch=run.theta_catch)
     else:
-        s = naive.advance(sys, s, n_steps, dt)  # unrolled RK4 stages: jvp-able
+        s = internal.naive_advance(sys, s, n_steps, dt)  # unrolled RK4 stages: jvp-able
     return (unwrapped(sys, s), s.omega), s
 
 
@@ -79,9 +77,9 @@ def driver_advance(params: Params, c, n_steps, dt, method: str = "stickslip"):
     """Advance one carry by ``n_steps`` grid steps of ``dt`` with simulate's own compiled
     program (``drivers.advance_batch`` on a batch of one: chunks, refresh, checks; dt and
     n_steps traced), so the benchmarks share its compilation with ``simulate``/``sweep``."""
-    static, dyn = drivers.split_run(RunSpec(dt=dt, method=method))
+    static, dyn = internal.split_run(RunSpec(dt=dt, method=method))
     cb = jax.tree_util.tree_map(lambda x: x[None], c)
-    out = drivers.advance_batch(drivers.batch_params(params, 1, 1), cb, jnp.asarray(n_steps),
+    out = internal.advance_batch(internal.batch_params(params, 1, 1), cb, jnp.asarray(n_steps),
                                  static, dyn)
     return jax.tree_util.tree_map(lambda x: x[0], out)
 
@@ -89,7 +87,7 @@ def driver_advance(params: Params, c, n_steps, dt, method: str = "stickslip"):
 def carry_of(sys, st):
     """A driver carry (energy check reset) around a state."""
     e = sys.energy(st.theta, st.omega, st.k)
-    return drivers.Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype),
+    return internal.Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype),
                           bad=jnp.array(False))
 
 
@@ -104,7 +102,7 @@ def tangent_run(sys, st, v, n_steps: int, dt: float, segments: int, method: str 
         dv = jnp.stack([jnp.where(free, dth, 0.0), jnp.where(free, dom, 0.0)])
         nrm = float(jnp.linalg.norm(dv))
         if not (np.isfinite(nrm) and nrm > 0):
-            raise drivers.SimulationError(f"{method}: tangent norm {nrm} after piece {j}")
+            raise SimulationError(f"{method}: tangent norm {nrm} after piece {j}")
         logs[j] = math.log(nrm)
         v = dv / nrm
     return logs, st
@@ -135,10 +133,10 @@ def prepared_states(params: Params, run: RunSpec, replicas: int, t_transient: fl
     n_tr = run.n_steps(t_transient)
     out, t0 = [], time.perf_counter()
     for r in range(replicas):
-        c = drivers.start(sys, jax.random.fold_in(base, r), run, "lax")
+        c = internal.start(sys, jax.random.fold_in(base, r), run, "lax")
         c = driver_advance(params, c, n_tr, run.dt, "stickslip")
         if bool(c.bad) or int(c.st.stalled):
-            raise drivers.SimulationError(f"transient of replica {r} blew up or stalled")
+            raise SimulationError(f"transient of replica {r} blew up or stalled")
         out.append(_restart_clock(c.st))
     return sys, out, time.perf_counter() - t0
 
@@ -147,10 +145,6 @@ def _restart_clock(st):
     """t = 0, step = 0: the integrators compute the grid time as step * dt, so a state is
     advanced with another dt only after its clock is reset."""
     return eqx.tree_at(lambda s: (s.t, s.step), st, (jnp.zeros_like(st.t), jnp.zeros_like(st.step)))
-
-
-def _to_naive(st):
-    return eqx.tree_at(lambda s: (s.held, s.P), st, (jnp.zeros_like(st.held), jnp.zeros_like(st.P)))
 
 
 def estimate(logs, tau: float, skip: int, blocks: int) -> dict:
@@ -178,11 +172,11 @@ def measure(cfg: dict, method: str = "stickslip", dt: float | None = None, state
         raise ValueError(f"tau = {cfg['tau']:g} is not a whole number of steps of dt = {dt:g}")
     reps, t_wall = [], 0.0
     z = jnp.zeros((2, sys.N), sts[0].theta.dtype)
-    block(jvp_piece(sys, _to_naive(sts[0]) if method == "naive" else sts[0], z, jnp.asarray(n),
+    block(jvp_piece(sys, to_naive(sts[0]) if method == "naive" else sts[0], z, jnp.asarray(n),
                     jnp.asarray(dt), method))  # compile and warm up outside the timing
     for r, st in enumerate(sts):
         if method == "naive":
-            st = _to_naive(st)
+            st = to_naive(st)
         key = jax.random.fold_in(jax.random.PRNGKey(cfg["seed"] + 1000), r)
         v = jax.random.normal(key, (2, sys.N), st.theta.dtype)
         v = jnp.where(st.held[None], 0.0, v)
@@ -198,7 +192,7 @@ def measure(cfg: dict, method: str = "stickslip", dt: float | None = None, state
             f"(blocks {[round(b, 3) for b in e['blocks']]})")
     lams = np.array([e["lam"] for e in reps])
     R = len(lams)
-    s0 = _to_naive(sts[0]) if method == "naive" else sts[0]
+    s0 = to_naive(sts[0]) if method == "naive" else sts[0]
     v0 = jax.random.normal(jax.random.PRNGKey(7), (2, sys.N), s0.theta.dtype)
     chk = tangent_fd_check(sys, s0, jnp.where(s0.held[None], 0.0, v0), n, dt, method)
     return dict(method=method, dt=dt, replicas=reps, lam=float(lams.mean()),

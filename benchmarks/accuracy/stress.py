@@ -30,10 +30,10 @@ import traceback
 import jax
 import numpy as np
 
-from granjax.drivers import SimulationError, run_batch, run_pile, simulate
+from granjax import SimulationError, internal, run_pile, simulate
 from granjax.params import Params, RunSpec, dt_stability_limit
 
-from .common import environment, fmt, log, write_outputs
+from ..common import environment, fmt, log, write_outputs
 
 BUDGET_TOL = 1e-5  # energy budget error / dissipated energy
 RISE_TOL = 1e-8  # largest energy rise between checks, energy units (per replica, summed)
@@ -296,7 +296,7 @@ def _long_runs(cfg, lengths):
     return out
 
 
-def _long_child() -> None:
+def long_child() -> None:
     """Entry of the subprocess of ``case_long``: config JSON on stdin, numbers JSON on stdout."""
     import json
     import sys
@@ -319,8 +319,8 @@ def case_long(cfg):
         import subprocess
         import sys
         from pathlib import Path
-        root = Path(__file__).resolve().parent.parent
-        proc = subprocess.run([sys.executable, "-c", "from benchmarks.stress import _long_child; _long_child()"],
+        root = Path(__file__).resolve().parents[2]
+        proc = subprocess.run([sys.executable, "-c", "from benchmarks.accuracy.stress import long_child; long_child()"],
                               input=json.dumps([cfg, lengths]), capture_output=True, text=True, cwd=root,
                               env={**__import__("os").environ, "PYTHONPATH": str(root)})
         line = [x for x in proc.stdout.splitlines() if x.startswith("@@JSON@@")]
@@ -412,7 +412,7 @@ def case_dt(cfg):
                           t_average=max(cfg["t_average"], 50 * fac * lim))
             what = f"N = {N}, dt = {fac:g} x limit = {fac * lim:.4g}, {method}, run_batch (no dt check)"
             try:
-                raw, _, _ = run_batch(p, run, progress=False)
+                raw, _, _ = internal.run_batch(p, run, progress=False)
                 th = np.asarray(raw["theta"])
                 fin = bool(np.all(np.isfinite(th)))
                 rows.append(_row(f"dt = {fac:g} x limit, {method}", what, dict(finite=fin, dt_limit=lim),

@@ -1,13 +1,13 @@
 """Explicit RK4 (``granjax.naive``) against the semi-implicit friction scheme (``granjax.imex``)
 as N grows: largest stable dt, cost per unit simulated time, and the error at that dt.
 
-    python -m benchmarks.implicit [--quick] [--out docs/benchmarks] [--Ns 50,200,500,1000]
+    python -m benchmarks.speed.implicit [--quick] [--out docs/benchmarks] [--Ns 50,200,500,1000]
 
 For each N (reference case, phi = 24 deg, ``System`` as ``make_system`` builds it: dense K^-1
 below N = 500, ``ChainInverse`` from 500):
 
 1. **Flowing start**: ``replicas`` random starts (theta ~ U(-phi_s, phi_s), theta' ~ -U(0, 1),
-   ``benchmarks.throughput.random_start``), each advanced ``t_prep`` time units by RK4 at half
+   ``benchmarks.speed.throughput.random_start``), each advanced ``t_prep`` time units by RK4 at half
    its estimated limit.
 2. **Largest stable dt** of each method from replica 0's flowing state: doubling from
    ``dt_stability_limit`` until a run of ``t_probe`` time units blows up (non-finite, or
@@ -38,12 +38,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from granjax.integrators import imex, naive
-from granjax import model
+from granjax import internal, model
 from granjax.params import Params, dt_stability_limit
 from granjax.system import make_system
 
-from .common import block, environment, fmt, log, study_parser, time_compiled, write_outputs
+from ..common import block, environment, fmt, log, study_parser, time_compiled, write_outputs
 from .throughput import naive_state, random_start
 
 FULL = dict(Ns=[50, 200, 500, 1000], phi=24.0, seed=0, replicas=3, t_prep=1.0, t_probe=5.0,
@@ -52,7 +51,7 @@ FULL = dict(Ns=[50, 200, 500, 1000], phi=24.0, seed=0, replicas=3, t_prep=1.0, t
 QUICK = dict(Ns=[20], phi=24.0, seed=0, replicas=2, t_prep=0.1, t_probe=0.3, bisect=1,
              usable=0.7, t_acc=0.5, ref_div=4, ladder_below=1, work_s=0.01, reps=1,
              solve_Ns=[7], targets=[1e-2, 3e-2])
-METHODS = {"rk4": jax.jit(naive.advance), "imex": jax.jit(imex.advance)}
+METHODS = {"rk4": jax.jit(internal.naive_advance), "imex": jax.jit(internal.imex_advance)}
 DT_CAP = 2.0  # no step above this (|theta'| ~ 1 skips a cell far earlier)
 
 
@@ -226,8 +225,8 @@ def solve_timings(Ns, reps=200) -> list:
     for N in Ns:
         K = make_system(Params.from_degrees(N=N, phi=24.0), solve="dense").K
         args = (jnp.ones(N), jnp.linspace(0.0, 3.0, N))
-        fs = {"structured": jax.jit(lambda b, d: imex.shifted_solve(b, d, 0.5)),
-              "dense": jax.jit(lambda b, d, K=K: imex.shifted_solve_dense(K, b, d))}
+        fs = {"structured": jax.jit(lambda b, d: internal.shifted_solve(b, d, 0.5)),
+              "dense": jax.jit(lambda b, d, K=K: internal.shifted_solve_dense(K, b, d))}
         times = {k: [] for k in fs}
         for k, f in fs.items():
             block(f(*args))
@@ -240,12 +239,10 @@ def solve_timings(Ns, reps=200) -> list:
     return out
 
 
-def run(quick: bool, out: str, overrides: dict | None = None, command: str | None = None) -> dict:
+def run(quick: bool, out: str, overrides: dict | None = None) -> dict:
     cfg = dict(QUICK if quick else FULL)
     cfg.update({k: v for k, v in (overrides or {}).items() if v is not None})
     env = environment()
-    if command:
-        env["command"] = command
     name = "implicit_quick" if quick else "implicit"
     log(f"implicit: {cfg}")
     solves = solve_timings(cfg["solve_Ns"], reps=20 if quick else 200)
@@ -294,7 +291,7 @@ def _markdown(res, quick) -> str:
          "imex us/step | RK4 s/t.u. | imex s/t.u. | RK4 error | imex error | cost ratio RK4/imex at usable dt |",
          "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in res["rows"]:
-        st, u, c = r["stability"], r["usable_dt"], r["cost"]["s_per_step"]
+        st, c = r["stability"], r["cost"]["s_per_step"]
         ls = {m: st[m]["largest_stable"] for m in st}
         cap = " (cap)" if st["imex"]["capped"] else ""
         ratio = ls["imex"] / ls["rk4"] if ls["imex"] and ls["rk4"] else None
@@ -404,7 +401,7 @@ def render(json_path: str, command: str | None = None) -> None:
     import json
     from pathlib import Path
 
-    from .common import env_markdown
+    from ..common import env_markdown
 
     jp = Path(json_path)
     d = json.loads(jp.read_text())
@@ -443,7 +440,7 @@ def _plot(res, path) -> None:
 
 
 def main(argv=None) -> int:
-    ap = study_parser("python -m benchmarks.implicit", __doc__, "N = 20, seconds")
+    ap = study_parser("python -m benchmarks.speed.implicit", __doc__, "N = 20, seconds")
     ap.add_argument("--Ns", type=lambda s: [int(x) for x in s.split(",")], default=None)
     ap.add_argument("--replicas", type=int, default=None)
     ap.add_argument("--reps", type=int, default=None)
@@ -452,8 +449,7 @@ def main(argv=None) -> int:
         render(a.render)
         return 0
     jax.config.update("jax_enable_x64", True)
-    run(a.quick, a.out, dict(Ns=a.Ns, replicas=a.replicas, reps=a.reps),
-        command=" ".join(["python -m benchmarks.implicit", *(argv if argv is not None else sys.argv[1:])]))
+    run(a.quick, a.out, dict(Ns=a.Ns, replicas=a.replicas, reps=a.reps))
     return 0
 
 

@@ -41,13 +41,11 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from granjax import internal, model
 from granjax.params import Params, RunSpec, dt_stability_limit
-from granjax import drivers, model
-from granjax.integrators import events, naive, stickslip
-from granjax.integrators.rk4 import rk4_step
 from granjax.system import make_system
 
-from .common import compile_and_warm, environment, fmt, log, time_compiled, write_outputs
+from ..common import compile_and_warm, environment, fmt, log, time_compiled, to_naive, write_outputs
 
 FULL = dict(N=50, phis=[20.0, 24.0, 30.0, 45.0], dt=0.01, t_transient=200.0, t_time=100.0,
             reps=3, batch=16, seed=0)
@@ -56,10 +54,8 @@ TARGET_RATIO = 2.0
 
 
 def _to_naive(c):
-    """The same state for the naive method: nothing held (naive ignores P)."""
-    st = c.st
-    st = eqx.tree_at(lambda s: (s.held, s.P), st, (jnp.zeros_like(st.held), jnp.zeros_like(st.P)))
-    return eqx.tree_at(lambda x: x.st, c, st)
+    """The same carry for the naive method: nothing held (naive ignores P)."""
+    return eqx.tree_at(lambda x: x.st, c, to_naive(c.st))
 
 
 def _catch_kw(run: RunSpec) -> dict:
@@ -76,9 +72,9 @@ def _make_fns(params: Params, run: RunSpec, n_tr: int, n_time: int, batched: boo
                      chunk=run.chunk, batching="vmap")
 
     def make(r: RunSpec, n: int, layout: str):
-        one = lambda p, c: drivers.advance(make_system(p, trap=True), c, n, r, "lax")
+        one = lambda p, c: internal.advance(make_system(p, trap=True), c, n, r, "lax")
         if batched:
-            return jax.jit(lambda c: drivers.over_batch(one, params, c, layout))
+            return jax.jit(lambda c: internal.over_batch(one, params, c, layout))
         return jax.jit(lambda c: one(params, c))
 
     fns = dict(transient=make(run, n_tr, run.batch_layout),
@@ -120,7 +116,7 @@ def measure(phi_deg: float, cfg: dict, batched: bool) -> dict:
     T_tr, T = n_tr * dt, n_time * dt
     B = cfg["batch"] if batched else 1
     base = jax.random.PRNGKey(cfg["seed"])
-    start = lambda k: drivers.start(sys, k, run, "lax")
+    start = lambda k: internal.start(sys, k, run, "lax")
     if batched:
         keys = jnp.stack([jax.random.fold_in(base, r) for r in range(B)])
         c0 = jax.vmap(start)(keys)
@@ -217,19 +213,19 @@ def anatomy(params: Params, st, dt: float, n: int, reps: int) -> dict:
     sys = make_system(params)
     P = st.P
     rate = lambda om: model.dissipation_rate(om, sys.rho)
-    f = lambda y: (y[1], stickslip.acceleration(sys, P, y[0], y[1]), rate(y[1]))
+    f = lambda y: (y[1], internal.acceleration(sys, P, y[0], y[1]), rate(y[1]))
 
     def loop(level):
         def body(_, c):
             th, om, D, acc, react = c
-            th1, om1, D1 = rk4_step(f, (th, om, D), (om, acc, rate(om)), dt)
-            a1 = stickslip.acceleration(sys, P, th1, om1)
-            r1 = stickslip.reaction(sys, a1, st.held) if level >= 1 else react
+            th1, om1, D1 = internal.rk4_step(f, (th, om, D), (om, acc, rate(om)), dt)
+            a1 = internal.acceleration(sys, P, th1, om1)
+            r1 = internal.reaction(sys, a1, st.held) if level >= 1 else react
             if level >= 2:
-                cq = events.quintic(th, om, acc, th1, om1, a1, dt)
-                hit, _, _, _ = events.crossing_candidates(cq, sys.phi_s, ~st.held)
+                cq = internal.quintic(th, om, acc, th1, om1, a1, dt)
+                hit, _, _, _ = internal.crossing_candidates(cq, sys.phi_s, ~st.held)
                 hit = hit | jnp.any(st.held & ((r1 > sys.upper) | (r1 < sys.lower)
-                                               | (stickslip.violation(sys, react, st.held) > 0)))
+                                               | (internal.violation(sys, react, st.held) > 0)))
                 th1 = th1 + jnp.where(hit, 1e-300, 0.0)  # keep the tests alive
             return 0.999 * th1, 0.999 * om1, D1, a1, r1
         c0 = (st.theta, st.omega, st.dissipated, st.acc, st.react)
@@ -237,7 +233,7 @@ def anatomy(params: Params, st, dt: float, n: int, reps: int) -> dict:
 
     fns = {i: loop(i) for i in range(len(ANATOMY_PARTS))}
     nst = eqx.tree_at(lambda s: s.held, st, jnp.zeros_like(st.held))
-    fns["naive"] = (jax.jit(lambda s: naive.advance(sys, s, n, dt)), nst)
+    fns["naive"] = (jax.jit(lambda s: internal.naive_advance(sys, s, n, dt)), nst)
     times = {k: [] for k in fns}
     for fn, c in fns.values():
         jax.block_until_ready(fn(c))

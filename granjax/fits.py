@@ -1,5 +1,6 @@
-"""The paper's guideline fit of the flow depth (Figs. 9 and 10), by numpy-only least squares,
-with standard errors: H = alpha sin(phi) / sin(phi_c - phi), for phi < phi_c.
+"""The paper's guideline fit of the flow depth (Figs. 8-10, and the full-model comparison of
+``granjax.full.compare``), by numpy-only least squares, with standard errors:
+H = alpha sin(phi) / sin(phi_c - phi), for phi < phi_c.
 
 The captions print alpha sin(phi) / sin(phi - phi_c) and call phi_c the *divergence angle*,
 above which the flow reaches the bottom (it grows with phi_s and falls with J). As printed the
@@ -21,12 +22,21 @@ import math
 
 import numpy as np
 
-__all__ = ["divergence_model", "fit_divergence", "fit_points"]
+__all__ = ["divergence_model", "fit_divergence", "fit_points", "fit_set"]
 
 
 def divergence_model(phi_deg, alpha, phi_c_deg):
-    """alpha sin(phi) / sin(phi_c - phi) (angles in degrees); diverges at phi_c, negative
-    above it."""
+    """The guideline H = alpha sin(phi) / sin(phi_c - phi); diverges at phi_c, negative
+    above it.
+
+    Args:
+        phi_deg: incline angles (deg), any shape.
+        alpha: amplitude (grain diameters d).
+        phi_c_deg: divergence angle (deg).
+
+    Returns:
+        np.ndarray: H (d), the shape of ``phi_deg``.
+    """
     phi = np.radians(np.asarray(phi_deg, float))
     return alpha * np.sin(phi) / np.sin(math.radians(phi_c_deg) - phi)
 
@@ -41,12 +51,24 @@ def _profile(phi, H, w, phi_c):
 def fit_divergence(phi_deg, H, H_err=None, *, phi_c_max_deg: float | None = None) -> dict:
     """Least-squares fit of H = alpha sin(phi) / sin(phi_c - phi) to points (phi_deg, H).
 
-    ``H_err``: standard errors (weights 1/err^2; non-finite or non-positive errors are replaced
-    by the median of the valid ones, all-invalid means unweighted). phi_c is searched in
-    (max(phi), phi_c_max_deg (default min(max(phi) + 30, 90))]; ``at_bound`` says
-    that the best phi_c lies at an end of that range (no divergence resolved). Needs >= 3 points.
-    Returns alpha, alpha_err, phi_c (deg), phi_c_err (deg), chi2, dof, n, corr (correlation of
-    the two estimates), weighted (bool)."""
+    phi_c is searched in (max(phi), phi_c_max_deg]; non-finite points are dropped.
+
+    Args:
+        phi_deg: angles (deg), (n,) (any shape, flattened).
+        H: flow depths (d), the shape of ``phi_deg``.
+        H_err: standard errors of H (d), or None (unweighted). Weights 1/err^2; non-finite or
+            non-positive errors are replaced by the median of the valid ones, all-invalid
+            means unweighted.
+        phi_c_max_deg: upper end of the phi_c search (deg); default min(max(phi) + 30, 90).
+
+    Returns:
+        dict: alpha, alpha_err (d), phi_c, phi_c_err (deg), chi2, dof, n, corr (correlation
+        of the two estimates), weighted (bool), at_bound (bool: the best phi_c lies at an end
+        of the search range, no divergence resolved).
+
+    Raises:
+        ValueError: fewer than 3 finite points.
+    """
     phi_deg = np.asarray(phi_deg, float).ravel()
     H = np.asarray(H, float).ravel()
     ok = np.isfinite(phi_deg) & np.isfinite(H)
@@ -100,7 +122,18 @@ def fit_divergence(phi_deg, H, H_err=None, *, phi_c_max_deg: float | None = None
 def fit_points(phi_deg, H, N: int, *, flowing=None, frac: float = 0.6):
     """Which points of a depth curve the guideline fit uses: flowing (``flowing`` mask, if
     given), H > 0, and below saturation: angles before the first one where H >= frac N
-    (the fit describes the divergence, not the saturation at H = N)."""
+    (the fit describes the divergence, not the saturation at H = N).
+
+    Args:
+        phi_deg: angles (deg), (A,), in increasing order.
+        H: flow depths (d), (A,).
+        N: number of layers of the pile.
+        flowing: (A,) bool mask of the angles where the flow survived, or None (all).
+        frac: saturation threshold as a fraction of N.
+
+    Returns:
+        np.ndarray: (A,) bool, the points to fit.
+    """
     phi_deg = np.asarray(phi_deg, float)
     H = np.asarray(H, float)
     use = np.isfinite(H) & (H > 0)
@@ -110,3 +143,33 @@ def fit_points(phi_deg, H, N: int, *, flowing=None, frac: float = 0.6):
     if sat.size:
         use &= phi_deg < phi_deg[sat[0]]
     return use
+
+
+def fit_set(phis, H_b, H_b_err, flowing, N: int):
+    """The guideline fit of one depth curve (a parameter set of Figs. 8-10, or one staircase
+    of ``granjax.full.compare``): ``fit_points``, then ``fit_divergence``.
+
+    Weights: 1 / max(SE, 5 % of H_b)^2. A standard error from a few replicas is itself
+    uncertain by tens of per cent and sometimes near zero by chance; unfloored, such a point
+    dominates the fit (measured on the full run: two of four sets of Fig. 9 then ran to the
+    edge of the phi_c search).
+
+    Args:
+        phis: angles (deg), (A,) numpy array, increasing.
+        H_b: flow depths (d), (A,).
+        H_b_err: their standard errors (d), (A,) (NaN allowed).
+        flowing: (A,) bool, the angles where the flow survived.
+        N: number of layers of the pile.
+
+    Returns:
+        tuple: (points used, (A,) bool; the ``fit_divergence`` dict, or None when fewer than
+        3 points qualify or the fit fails).
+    """
+    use = fit_points(phis, H_b, N, flowing=flowing)
+    if use.sum() < 3:
+        return use, None
+    err = np.maximum(np.nan_to_num(np.asarray(H_b_err, float), nan=0.0), 0.05 * np.abs(H_b))
+    try:
+        return use, fit_divergence(phis[use], H_b[use], err[use])
+    except ValueError:
+        return use, None

@@ -2,7 +2,7 @@
 chaotic N = 50 pile, optionally blended with the exact short-time tangent response, against
 the 64-replica ensemble finite differences of docs/sensitivity_chaotic.md.
 
-``python -m benchmarks.fdt_response [--phi 20] [--wrt phi,rho] [--traj 16] [--length 6000]
+``python -m benchmarks.studies.fdt_response [--phi 20] [--wrt phi,rho] [--traj 16] [--length 6000]
 [--transient 2000] [--sample 0.5] [--out runs/fdt] [--analyse-only]``
 
 Results of the run at 18, 20 and 22 deg (negative): ``docs/benchmarks/fdt_response.md`` and
@@ -12,7 +12,7 @@ angle at the defaults, so ``--out`` defaults to ``runs/fdt``, not to ``docs/``.
 What it measures. For dx/dt = F(x; p), x = (theta_n, theta'_n) of every layer (theta wrapped in
 its trap cell, the state the integrator carries), a parameter perturbation delta F = dF/dp acts
 on the velocity equations only: delta F_omega = P W dg/dp (P the constrained inverse of the
-current held set, held rows zero; ``jax.jvp`` of ``stickslip._acc`` w.r.t. phi or rho). The
+current held set, held rows zero; ``jax.jvp`` of ``stickslip.acceleration`` w.r.t. phi or rho). The
 linear response of a stationary mean <A> is
 
     d<A>/dp = int_0^inf R_A(t) dt,   R_A(t) = Cov(A(x(t)), B(x(0))),
@@ -55,13 +55,12 @@ import argparse
 import json
 import math
 import os
-import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .common import environment, log
+from ..common import command_line, environment, log
 
 FD_REF = {  # docs/sensitivity_chaotic.md, 64 replicas, read over [300, 600]
     18.0: dict(phi=(37.9, 4.2), rho=(-0.56, 0.66)),
@@ -74,19 +73,20 @@ TCS = [0.5, 1, 2, 4, 10, 20, 50, 100, 200, 300, 400, 500, 600]
 # ----------------------------------------------------------------------------- sampling
 
 def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
-    import jax
     import equinox as eqx
+    import jax
     import jax.numpy as jnp
     from jax import lax
-    from granjax.sensitivity import shadowing as sh
-    from granjax.integrators import stickslip
-    from granjax.drivers import advance_chunk
+
+    from granjax import internal
     from granjax.params import Params, RunSpec
+    from granjax.sensitivity import shadowing as sh
+    from granjax.sensitivity.table import as_float
     from granjax.system import make_system
 
-    p = sh._as_float(Params.from_degrees(N=50, phi=phi_deg))
+    p = as_float(Params.from_degrees(N=50, phi=phi_deg))
     run = RunSpec(dt=0.01, t_transient=transient, t_average=0.0, replicas=traj, seed=seed)
-    dyn = sh._dynamics(run)
+    dyn = sh.dynamics(run)
     sub = int(round(dt_sample / run.dt))
     if not 1 <= sub <= dyn.chunk:
         raise ValueError(f"--sample {dt_sample:g} must lie between dt = {run.dt:g} and "
@@ -99,7 +99,7 @@ def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
         """delta F_omega for each p in wrt (jvp of the acceleration), and div delta F."""
         out = []
         for w in wrt:
-            f = lambda v: stickslip.acceleration(make_system(params.replace(**{w: v})), st.P, st.theta, st.omega)
+            f = lambda v: internal.acceleration(make_system(params.replace(**{w: v})), st.P, st.theta, st.omega)
             out.append(jax.jvp(f, (getattr(params, w),), (jnp.ones_like(getattr(params, w)),))[1])
         sys_ = make_system(params)
         div_rho = -2.0 * jnp.sum(jnp.diagonal(st.P) * sys_.W * jnp.abs(st.omega))
@@ -110,7 +110,7 @@ def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
         sys_ = make_system(params)
 
         def body(cc, _):
-            cc = advance_chunk(sys_, cc, sub, dyn, "lax")
+            cc = internal.advance_chunk(sys_, cc, sub, dyn, "lax")
             st = cc.st
             d, dv = dF(params, st)
             return cc, (st.theta, st.omega, sys_.displacement(st.theta, st.k), d, dv, st.held)
@@ -127,7 +127,7 @@ def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
         parts = []
         for b in range(n_blk):
             c, o = block(p, c)
-            sh._raise_if_bad(c, p, run, "fdt sampling")
+            sh.raise_if_bad(c, p, run, "fdt sampling")
             parts.append([np.asarray(a) for a in o])
         finals.append(c)
         cat = [np.concatenate([q[i] for q in parts]) for i in range(6)]
@@ -145,8 +145,8 @@ def sample(phi_deg, wrt, traj, length, transient, dt_sample, seed, out_dir):
 
 def windowed(finals, p, run, wrt, tau=4.0, n_sub=8, windows=8):
     """Exact short-time response (tangent, saltation included) from the final states."""
-    from granjax.sensitivity import shadowing as sh
     from granjax.params import RunSpec
+    from granjax.sensitivity import shadowing as sh
     r2 = RunSpec(dt=run.dt, t_transient=0.0, t_average=tau * windows, replicas=len(finals), seed=0)
     t0 = time.perf_counter()
     res = sh.windowed_gradient(p, r2, "H_b", tuple(wrt), tau=tau, n_sub=n_sub, states=finals)
@@ -161,6 +161,7 @@ def _hb_weights(v):
     """(w, H_b) of a mean profile v: H_b by the project's one definition
     (``granjax.sensitivity.shadowing.flow_observable``) and w_n = sum_{m>=n} dH_b/dv_m by autodiff."""
     import jax
+
     from granjax.sensitivity.shadowing import flow_observable
     Hb, g = jax.value_and_grad(lambda u: flow_observable("H_b", u))(np.asarray(v, float))
     return np.flip(np.cumsum(np.flip(np.asarray(g)))), float(Hb)
@@ -352,7 +353,8 @@ def report(out, ref):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.studies.fdt_response",
+                                 description=__doc__.split("\n")[0])
     ap.add_argument("--phi", type=float, default=20.0)
     ap.add_argument("--wrt", default="phi")
     ap.add_argument("--traj", type=int, default=16)
@@ -382,8 +384,8 @@ def main(argv=None):
         wres = json.loads(wpath.read_text())
     out = analyse(path, a.tmax, wres)
     out["wall_s"] = time.perf_counter() - t0
-    out["environment"] = environment()
-    out["command"] = "python -m benchmarks.fdt_response " + " ".join(argv if argv is not None else sys.argv[1:])
+    out["environment"] = environment("benchmarks.studies.fdt_response")
+    out["command"] = command_line("benchmarks.studies.fdt_response")
     (Path(a.out) / f"fdt_{a.phi:g}.json").write_text(json.dumps(out, indent=1))
     txt = report(out, FD_REF.get(a.phi, {}))
     print(txt)

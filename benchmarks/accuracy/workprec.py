@@ -11,13 +11,13 @@ Three parts, each a log-log diagram (PNG, matplotlib Agg) plus rows of ``workpre
     angles) and ``stickslip`` (the accurate default) at several dt, and the high-accuracy
     reference (``stickslip`` at very small dt): here the exact orbit says how converged it is.
 (b) ``traj``: N = 50, phi = 24 deg, one flowing state prepared by a stickslip transient
-    (``benchmarks.lyapunov.prepared_states``, replica 0), advanced by ``horizon`` time units
+    (``benchmarks.accuracy.lyapunov.prepared_states``, replica 0), advanced by ``horizon`` time units
     through simulate's own compiled program (``lyapunov.driver_advance``: the driver's chunks,
     refreshes and checks) by each method at each dt. Error = largest
     |s_n - s_n^ref| over the layers (s = theta - 2 phi_s k, the unwrapped angle, radians) and
     largest |theta'_n - theta'_n^ref|, the reference being stickslip at ``dt_ref`` (its
     convergence is shown by the difference to 2 dt_ref). The horizon is short against the
-    largest Lyapunov exponent (``benchmarks.lyapunov``; the amplification e^(lambda T) is
+    largest Lyapunov exponent (``benchmarks.accuracy.lyapunov``; the amplification e^(lambda T) is
     reported), so the errors are the integrators' and not chaos.
 (c) ``stats``: N = 50, H_b and Gamma_s (Eq. (8), Sec. III B) at phi = 20 and 24 deg from
     ``replicas`` random starts per dt (the same seeds at every dt), a transient and an averaging
@@ -33,18 +33,16 @@ from __future__ import annotations
 import math
 import time
 
-import jax.numpy as jnp
 import numpy as np
 
-from granjax import exact, model
-from granjax.integrators import stickslip
-from granjax.drivers import SimulationError, simulate
+from granjax import SimulationError, model, simulate
 from granjax.params import Params, RunSpec, dt_stability_limit
 from granjax.system import make_system
 
+from ..common import block, environment, fmt, log, to_naive, write_outputs
+from ..speed.throughput import equal_accuracy, solve_ivp_pile
 from . import lyapunov
-from .throughput import _equal_accuracy, solve_ivp_pile
-from .common import block, environment, fmt, log, write_outputs
+from .orbit import one_grain_orbit, orbit_start
 
 FULL = dict(
     parts="orbit,traj,stats", seed=0, reps=7,
@@ -97,12 +95,8 @@ def orbit_part(cfg: dict, reps: int) -> dict:
     o = cfg
     p = Params.from_degrees(N=1, phi=o["phi"])
     sys = make_system(p)
-    run = RunSpec()
-    T1 = float(exact.one_grain_period(p.phi, p.phi_s, p.rho, p.J))
-    v_exact = float(exact.one_grain_mean_velocity(p.phi, p.phi_s, p.rho, p.J))
-    u0 = float(exact.one_grain_u(p.phi_s, p.phi, p.phi_s, p.rho, p.J))
-    st0 = stickslip.init_state(sys, jnp.array([float(p.phi_s)]), jnp.array([-math.sqrt(u0)]),
-                               jnp.zeros(1, bool))
+    T1, v_exact, u0 = one_grain_orbit(p)
+    st0 = orbit_start(sys, p, u0)
     x0 = float(model.displacement(st0.theta, st0.k, sys.phi_s)[0])
     T = o["periods"] * T1
     c0 = lyapunov.carry_of(sys, st0)
@@ -140,7 +134,7 @@ def traj_part(cfg: dict, reps: int, seed: int, lyap: dict | None) -> dict:
     sys, states, tr_wall = lyapunov.prepared_states(params, RunSpec(seed=seed), 1, o["t_transient"])
     st0 = states[0]
     c0 = lyapunov.carry_of(sys, st0)
-    c0_naive = lyapunov.carry_of(sys, lyapunov._to_naive(st0))
+    c0_naive = lyapunov.carry_of(sys, to_naive(st0))
     lim = dt_stability_limit(params, RunSpec().omega0)
     fn = lambda c, n, h, method: lyapunov.driver_advance(params, c, n, h, method)
 
@@ -214,8 +208,8 @@ def _ivp_rows(params, st0, ref, rows, o, reps, floor):
             err = float(np.max(np.abs(th - 2.0 * phi_s * k - ref["s"])))
             row = dict(method=method, rtol=rtol, err_s=err, err_omega=float(np.max(np.abs(om - ref["omega"]))),
                        wall_s=min(ts), nfev=nfev, events=ev)
-            row.update(_equal_accuracy(ss, err, min(ts)))
-            row["speedup_net"] = _equal_accuracy(ss_net, err, min(ts))["speedup"]
+            row.update(equal_accuracy(ss, err, min(ts)))
+            row["speedup_net"] = equal_accuracy(ss_net, err, min(ts))["speedup"]
             out.append(row)
             log(f"  traj solve_ivp {method} rtol = {rtol:g}: max|ds| = {err:.2e}, wall {min(ts) * 1e3:.1f} ms, "
                 f"stickslip faster x{fmt(row['speedup'])} at equal error")
@@ -273,8 +267,9 @@ def stats_part(cfg: dict, seed: int) -> dict:
 def _plots(out, prefix, res):
     import matplotlib
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     from pathlib import Path
+
+    import matplotlib.pyplot as plt
     paths = []
     style = dict(stickslip=("C0", "o", "stickslip (default)"), naive=("C3", "s", "naive RK4"),
                  reference=("k", "*", "reference: stickslip, very small dt"))
@@ -414,7 +409,7 @@ def _markdown(cfg, res, quick, lyap, partial) -> str:
             L += [f"scipy `solve_ivp`: not compared here ({iv['skipped']}).", ""]
         elif iv:
             L += ["Against scipy `solve_ivp` with 2 N terminal events, re-indexing and restarting at each "
-                  "(`benchmarks/throughput.py: solve_ivp_pile`, atol = rtol / 100), from the same state to the "
+                  "(`benchmarks/speed/throughput.py: solve_ivp_pile`, atol = rtol / 100), from the same state to the "
                   "same reference; 'speed-up' = solve_ivp wall / stickslip wall at the same max abs(s - s_ref) "
                   "(log-log interpolation between the stickslip rows above; 'extrapolated' when outside them). "
                   f"'net': against the stickslip wall less one call of zero steps ({1e3 * t['zero_step_call_s']:.2f} ms: "

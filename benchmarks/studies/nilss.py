@@ -1,7 +1,7 @@
 """NILSS (non-intrusive least-squares shadowing, ``granjax.nilss``) for d<H_b>/dphi and
 d<H_b>/drho of the chaotic pile, against central FD of the ensemble mean.
 
-``python -m benchmarks.nilss [--quick] [--out docs/benchmarks] [--phis 20,18,22] ...``
+``python -m benchmarks.studies.nilss [--quick] [--out docs/benchmarks] [--phis 20,18,22] ...``
 
 1. Validation on Lorenz-63 (d<z>/drho ~ 1.01) with the same code, several seeds.
 2. Per angle (N = 50, reference case otherwise): an ensemble of states
@@ -30,8 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .common import environment, fmt, log, study_parser, write_outputs
-from .sensitivity_chaos import _growth, draw_growth, prepared_ensemble  # shared with that study
+from granjax.observables import sem
+
+from ..common import environment, fmt, log, study_parser, write_outputs
+from .sensitivity_chaos import draw_growth, prepared_ensemble, trajectory_growth  # shared with that study
+
+MODULE = "benchmarks.studies.nilss"
+"""This study's own command is ``python -m MODULE``."""
 
 FULL = dict(N=50, phis=[20.0, 18.0, 22.0], dt=0.01, mothers=8, per_mother=8, spacing=25.0,
             t_transient=1000.0, flowing=12, m=6, dT=1.0, n_samples=5, skip=5, K=500,
@@ -79,7 +84,7 @@ def _spectrum(cfg, p, run, states, nilss, sh):
     ex = np.stack(ex)
     out = dict(states=idx, T=cfg["spec_K"] * cfg["dT"], exponents=ex.tolist(),
                mean=ex.mean(0).tolist(),
-               sem=(sh._sem(ex).tolist() if len(idx) > 1 else [None] * ex.shape[1]),
+               sem=(sem(ex).tolist() if len(idx) > 1 else [None] * ex.shape[1]),
                positive_per_state=(ex > 0).sum(1).tolist(), free_layers_mean=nact,
                wall_s=time.perf_counter() - t0)
     log(f"  spectrum ({len(idx)} states, T = {out['T']:g}): {np.round(ex.mean(0), 3).tolist()} "
@@ -269,14 +274,13 @@ def _markdown(cfg, lor, angles, png, quick, total) -> str:
 def run(quick: bool, out_dir: str, overrides: dict | None = None, tag: str = "") -> dict:
     import jax
     jax.config.update("jax_enable_x64", True)
+    from granjax.params import Params, RunSpec
     from granjax.sensitivity import nilss
     from granjax.sensitivity import shadowing as sh
-    from granjax.params import Params, RunSpec
 
     cfg = dict(QUICK if quick else FULL)
     cfg.update({k: v for k, v in (overrides or {}).items() if v is not None})
-    env = environment()
-    env["command"] = "python -m benchmarks.nilss " + " ".join(sys.argv[1:])
+    env = environment(MODULE)
     suffix = ("_quick" if quick else "") + (f"_{tag}" if tag else "")
     name, png_name = f"nilss{suffix}", f"nilss_growth{suffix}.png"
     log(f"nilss: {cfg}")
@@ -287,7 +291,7 @@ def run(quick: bool, out_dir: str, overrides: dict | None = None, tag: str = "")
     for phi in cfg["phis"]:
         a, states, p, run_ = _angle(cfg, phi, nilss, sh, Params, RunSpec)
         if cfg.get("growth_phi") is not None and abs(phi - cfg["growth_phi"]) < 1e-9:
-            a["growth"] = _growth(cfg, states, p, run_, sh)
+            a["growth"] = trajectory_growth(cfg, states, p, run_, sh)
             _plot(Path(out_dir) / png_name, a["growth"], a, cfg)
             png = png_name
         angles.append(a)
@@ -304,7 +308,7 @@ def render(json_path: str) -> None:
     """Re-write the markdown and the plot of a finished run from its JSON (no simulation)."""
     import json
 
-    from .common import env_markdown
+    from ..common import env_markdown
 
     jp = Path(json_path)
     js = json.loads(jp.read_text())
@@ -319,7 +323,7 @@ def render(json_path: str) -> None:
 
 
 def main(argv=None) -> int:
-    ap = study_parser("python -m benchmarks.nilss", __doc__, "N = 8, under a minute")
+    ap = study_parser(f"python -m {MODULE}", __doc__, "N = 8, under a minute")
     ap.add_argument("--phis", type=lambda s: [float(x) for x in s.split(",")], default=None)
     ap.add_argument("--m", type=int, default=None, help="homogeneous tangents (0: from the spectrum)")
     ap.add_argument("--K", type=int, default=None, help="segments per NILSS trajectory")

@@ -6,7 +6,7 @@ Four parts, each in one process (ratios are measured side by side, compile exclu
 
 1. **Naive RK4, JAX vs numba.** ``granjax.integrators.naive.advance`` under ``jax.vmap`` over a batch of
    B angles (one compiled program; K^-1 shared, so the products are matrix-matrix) against
-   ``benchmarks.numba_ref.naive_rk4_batch`` (the same algorithm, a hand-written loop, one
+   ``benchmarks.speed.numba_ref.naive_rk4_batch`` (the same algorithm, a hand-written loop, one
    pile after the other, single-threaded), for B x N x {float64, float32}. The same random
    start (theta ~ U(-phi_s, phi_s), theta' ~ -U(0, 1), angles spread over 20-30 deg), the
    same dt (0.01, or 0.8 x ``dt_stability_limit`` when smaller), the same number of steps.
@@ -29,24 +29,21 @@ Four parts, each in one process (ratios are measured side by side, compile exclu
 from __future__ import annotations
 
 import math
-import statistics
 import time
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from granjax import exact, model
-from granjax.integrators import naive, stickslip
+from granjax import internal, model
 from granjax.params import Params, RunSpec, dt_stability_limit
 from granjax.ramp import with_angle
-from granjax.integrators.rk4 import GenericRK4, rk4_step
 from granjax.system import PileState, make_system
 
+from ..accuracy.orbit import one_grain_orbit, orbit_start
+from ..common import block, environment, fmt, log, write_outputs
 from . import numba_ref
-from .common import block, environment, fmt, log, write_outputs
 
 FULL = dict(batches=[1, 4, 16, 64, 256, 1024], Ns=[10, 50, 200], dtypes=["float64", "float32"],
             work_s=0.12, reps=3, max_steps=20000, min_steps=4, dt=0.01, seed=0, plain=True,
@@ -94,7 +91,7 @@ def step_for(N: int, dt: float) -> float:
 
 
 def _advance_one(sys0, phi, st, n, dt):
-    return naive.advance(with_angle(sys0, phi), st, n, dt)
+    return internal.naive_advance(with_angle(sys0, phi), st, n, dt)
 
 
 advance_naive_batch = jax.jit(jax.vmap(_advance_one, in_axes=(None, 0, 0, None, None)))
@@ -108,7 +105,7 @@ def _advance_one_generic(sys0, phi, st, n, dt):
     """``naive.advance`` stepping with ``granjax.integrators.rk4.GenericRK4`` (diffrax's generic explicit
     RK machinery, stages in an inner loop, on the same tableau) instead of the unrolled
     ``ClassicalRK4``: what the library's naive step cost before it was unrolled."""
-    return naive.advance(with_angle(sys0, phi), st, n, dt, solver=GenericRK4())
+    return internal.naive_advance(with_angle(sys0, phi), st, n, dt, solver=internal.GenericRK4())
 
 
 advance_generic_batch = jax.jit(jax.vmap(_advance_one_generic, in_axes=(None, 0, 0, None, None)))
@@ -121,13 +118,13 @@ def _advance_one_plain(sys0, phi, st, n, dt):
     (diffrax's ERK implementation): the measured cost of that loop. Returns (theta, omega,
     k, dissipated)."""
     sy = with_angle(sys0, phi)
-    f = lambda y: naive.vector_field(None, y, sy)
+    f = lambda y: internal.vector_field(None, y, sy)
 
     def body(_, c):
         th, om, k, D = c
         y0 = (th, om, D)
-        th, om, D = rk4_step(f, y0, f(y0), dt)
-        th, k = naive.wrap(th, k, sy.phi_s)
+        th, om, D = internal.rk4_step(f, y0, f(y0), dt)
+        th, k = internal.wrap(th, k, sy.phi_s)
         return th, om, k, D
 
     return lax.fori_loop(0, n, body, (st.theta, st.omega, st.k, st.dissipated))
@@ -297,12 +294,12 @@ def measure_accurate(B: int, cfg: dict) -> dict:
     run = RunSpec(dt=dt)
     sys = make_system(p)
     th, om = random_start(B, N, float(p.phi_s), cfg["seed"], np.float64)
-    init = jax.jit(jax.vmap(lambda t, o: stickslip.init_state(sys, t, o, jnp.zeros(N, bool))))
+    init = jax.jit(jax.vmap(lambda t, o: internal.stickslip_init_state(sys, t, o, jnp.zeros(N, bool))))
     st = init(jnp.asarray(th), jnp.asarray(om))
     n_tr, n = run.n_steps(a["t_transient"]), run.n_steps(a["t_time"])
 
     # the step count is traced: one compilation for the transient and the timed window
-    ss = jax.jit(lambda s, m: lax.map(lambda x: stickslip.advance(
+    ss = jax.jit(lambda s, m: lax.map(lambda x: internal.stickslip_advance(
         sys, x, m, dt, run.v_catch, theta_catch=run.theta_catch), s))
     f = ss.lower(st, jnp.int32(n)).compile()
     st = block(f(st, jnp.int32(n_tr)))
@@ -327,14 +324,6 @@ def measure_accurate(B: int, cfg: dict) -> dict:
 
 
 # ------------------------------------------------------------------ part 4: vs solve_ivp
-
-def _orbit_setup(phi_deg: float):
-    p = Params.from_degrees(N=1, phi=phi_deg)
-    T = float(exact.one_grain_period(p.phi, p.phi_s, p.rho, p.J))
-    v = float(exact.one_grain_mean_velocity(p.phi, p.phi_s, p.rho, p.J))
-    u0 = float(exact.one_grain_u(p.phi_s, p.phi, p.phi_s, p.rho, p.J))
-    return p, T, v, u0
-
 
 def solve_ivp_pile(p: Params, theta0, omega0, k0, t_end: float, method: str, rtol: float):
     """The pile by hand with ``scipy.integrate.solve_ivp`` (what a user would write): integrate
@@ -393,17 +382,17 @@ def solve_ivp_orbit(p: Params, omega0: float, t_end: float, method: str, rtol: f
 
 def measure_orbit(cfg: dict) -> dict:
     o = cfg["orbit"]
-    p, T, v_exact, u0 = _orbit_setup(o["phi"])
+    p = Params.from_degrees(N=1, phi=o["phi"])
+    T, v_exact, u0 = one_grain_orbit(p)
     t_end = o["periods"] * T
     om0 = -math.sqrt(u0)
     ss = []
     if o["dts"]:
         sys = make_system(p)
-        st0 = stickslip.init_state(sys, jnp.array([float(p.phi_s)]), jnp.array([om0]),
-                                   jnp.zeros(1, bool))
+        st0 = orbit_start(sys, p, u0)
         x0 = float(model.displacement(st0.theta, st0.k, sys.phi_s)[0])
         # step count and step traced: one compilation for every dt
-        f = jax.jit(lambda s, m, h: stickslip.advance(sys, s, m, h, 1e-3)).lower(
+        f = jax.jit(lambda s, m, h: internal.stickslip_advance(sys, s, m, h, 1e-3)).lower(
             st0, jnp.int32(1), jnp.float64(0.1)).compile()
     for dt in o["dts"]:
         n = int(round(t_end / dt))
@@ -428,7 +417,7 @@ def measure_orbit(cfg: dict) -> dict:
             err = abs(v - v_exact) / v_exact
             row = dict(method=method, rtol=rtol, atol=rtol * 1e-2, wall_s=min(ts), rel_err=err,
                        nfev=nfev, events=events)
-            row.update(_equal_accuracy(ss, err, min(ts)))
+            row.update(equal_accuracy(ss, err, min(ts)))
             ivp.append(row)
             log(f"  orbit solve_ivp {method} rtol={rtol:g}: err {err:.2e}, {min(ts) * 1e3:.3g} ms, "
                 f"speed-up at equal accuracy {fmt(row['speedup'])}")
@@ -436,7 +425,7 @@ def measure_orbit(cfg: dict) -> dict:
                 stickslip=ss, solve_ivp=ivp)
 
 
-def _equal_accuracy(ss: list, err: float, wall: float) -> dict:
+def equal_accuracy(ss: list, err: float, wall: float) -> dict:
     """stickslip's wall time at relative error ``err``: log-log interpolation between the
     measured points (a point outside their range is extrapolated along the end segment and
     flagged)."""
@@ -492,7 +481,7 @@ def _markdown(res: dict, quick: bool) -> str:
         L.append(f"| {k} | {r['sin_per_s']:.3g} | {r['matvec_flops_per_s']:.3g} | "
                  f"{r['gemm_flops_per_s']:.3g} (n = {r['gemm_n']}) |")
     L += ["", "One naive step of one pile: 8 N^2 + 73 N flops and 4 N sines "
-          "(`benchmarks/numba_ref.py: rhs_counts`). Limit = flops / rate + sines / sine rate; "
+          "(`benchmarks/speed/numba_ref.py: rhs_counts`). Limit = flops / rate + sines / sine rate; "
           "'limit (GEMM)' uses the numpy GEMM rate (the machine's best flop rate), 'limit (loop)' "
           "the in-cache scalar product loop.", "",
           "## Naive RK4: JAX (vmapped) vs numba", "",

@@ -1,7 +1,7 @@
 """Memory of gradients through long runs: reverse mode (checkpointed) against forward mode.
 
-    python -m benchmarks.grad_memory [--T 100,1000,10000] [--modes reverse,forward,driver]
-                                     [--out docs/benchmarks]
+    python -m benchmarks.speed.grad_memory [--T 100,1000,10000] [--modes reverse,forward,driver]
+                                           [--out docs/benchmarks]
 
 For each mode and run length T (time units) a fresh Python process compiles the gradient of
 one grain's whole-period mean velocity (``granjax.sensitivity.mean_observable``, N = 1, the
@@ -56,9 +56,8 @@ def child(mode: str, T: float, dt: float, checkpoints: int) -> dict:
     jax.config.update("jax_enable_x64", True)
     import jax.numpy as jnp
 
+    from granjax import Params, RunSpec, run_pile
     from granjax import sensitivity as G
-    from granjax.drivers import run_pile
-    from granjax.params import Params, RunSpec
 
     p = Params.from_degrees(N=1, phi=24.0)
     p = Params(N=1, **{w: jnp.asarray(float(getattr(p, w))) for w in ("phi", "phi_s", "rho", "J")})
@@ -97,7 +96,7 @@ def child(mode: str, T: float, dt: float, checkpoints: int) -> dict:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m benchmarks.grad_memory", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.speed.grad_memory", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--T", default="100,1000,10000", help="run lengths, time units")
     ap.add_argument("--modes", default="reverse,forward,driver")
@@ -116,12 +115,12 @@ def main(argv=None) -> int:
         return 0
     Ts = [float(x) for x in a.T.split(",") if x.strip()]
     modes = [m.strip() for m in a.modes.split(",") if m.strip()]
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     rows = []
     for mode in modes:
         for T in Ts:
-            cmd = [sys.executable, "-m", "benchmarks.grad_memory", "--child", mode, f"{T:g}",
+            cmd = [sys.executable, "-m", "benchmarks.speed.grad_memory", "--child", mode, f"{T:g}",
                    "--dt", f"{a.dt:g}"] + (["--checkpoints", str(a.checkpoints)]
                                            if a.checkpoints else [])
             r = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
@@ -136,7 +135,7 @@ def main(argv=None) -> int:
                   f"{row['compile_s']:.1f} s, dv/dphi = {row['dv_dphi']:.10f}", flush=True)
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
-    commands = [f"python -m benchmarks.grad_memory --T {a.T} --modes {a.modes} --dt {a.dt:g}"
+    commands = [f"python -m benchmarks.speed.grad_memory --T {a.T} --modes {a.modes} --dt {a.dt:g}"
                 + (f" --checkpoints {a.checkpoints}" if a.checkpoints else "")]
     if a.append and (out / "grad_memory.json").exists():
         old = json.loads((out / "grad_memory.json").read_text())

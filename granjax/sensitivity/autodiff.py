@@ -6,9 +6,9 @@ Which gradient to trust when (see ``docs/sensitivities.md``):
   The mean velocity is averaged over **whole periods**, between two forward trap crossings
   t_a < t_b: v = 2 sin(phi_s) (k_b - k_a) / (t_b - t_a). Its derivative is that of the two
   crossing times, which the stick-slip integrator differentiates by the implicit function
-  theorem (``granjax.stickslip``): the saltation term of the kink is included. It agrees with
-  the derivative of the closed-form orbit (``granjax.exact``) to ~1e-7 relative at dt = 0.01
-  (``tests/test_grad.py``). A fixed window [t0, t1] instead carries a phase term
+  theorem (``granjax.integrators.stickslip``): the saltation term of the kink is included. It
+  agrees with the derivative of the closed-form orbit (``granjax.exact``) to ~1e-7 relative at
+  dt = 0.01 (``tests/test_grad.py``). A fixed window [t0, t1] instead carries a phase term
   d x(t1)/dp whose size grows like t1 (the orbit's phase drifts with the period), so the
   derivative of a fixed-window average does **not** converge as the window grows; a smooth
   window (weights exp(-1/(s(1-s))), s the time through the window) suppresses it. All three are
@@ -19,16 +19,17 @@ Which gradient to trust when (see ``docs/sensitivities.md``):
   exp(lambda t), lambda ~ 2 per time unit for the naive scheme) it is astronomically large for
   long windows and **is not the derivative of the long-time average**; trust it only over
   horizons shorter than a few 1/lambda, or for a pile that is not chaotic.
-* ``method="fd"`` (a pile, the default for N > 1): ``granjax.shadowing.fd_gradient``, central
-  finite differences of the ensemble mean with common random numbers (each replica's prepared
-  state is run at p - h and at p + h), read over the second half of ``t_average``. It is the
-  estimator of d<O>/dp that stays valid for the flowing pile, whose depth responds to a
-  parameter over hundreds of time units (``docs/sensitivity_chaotic.md``: at N = 50,
-  20 deg it agrees with the slope of the reproduction's H_b(phi) fit). It needs long runs
-  (t_average of several hundred time units) and several replicas for a useful error bar.
-* ``method="windowed"``: ``granjax.shadowing.windowed_gradient``, an ensemble of windowed
-  tangents of length tau. It is the response over a short horizon tau only: at N = 50 and
-  18-22 deg it misses ~99 % of d<H_b>/dphi (the depth responds much more slowly than the
+* ``method="fd"`` (a pile, the default for N > 1):
+  ``granjax.sensitivity.shadowing.fd_gradient``, central finite differences of the ensemble mean
+  with common random numbers (each replica's prepared state is run at p - h and at p + h), read
+  over the second half of ``t_average``. It is the estimator of d<O>/dp that stays valid for the
+  flowing pile, whose depth responds to a parameter over hundreds of time units
+  (``docs/sensitivity_chaotic.md``: at N = 50, 20 deg it agrees with the slope of the
+  reproduction's H_b(phi) fit). It needs long runs (t_average of several hundred time units) and
+  several replicas for a useful error bar.
+* ``method="windowed"``: ``granjax.sensitivity.shadowing.windowed_gradient``, an ensemble of
+  windowed tangents of length tau. It is the response over a short horizon tau only: at N = 50
+  and 18-22 deg it misses ~99 % of d<H_b>/dphi (the depth responds much more slowly than the
   tangent stays predictable), so it is **not** an estimate of the stationary gradient there.
 * ``method="closed_form"`` (N = 1): the derivative of ``granjax.exact``'s orbit (no
   simulation), the reference the others are checked against.
@@ -40,14 +41,15 @@ wrong by O(1) however small dt (``tests/test_grad.py`` measures it).
 Modes: ``mode="forward"`` (``jax.jacfwd``, ``loop_kind="lax"``: cost ~ (1 + number of
 parameters) runs, memory of one run) or ``"reverse"`` (``jax.jacrev``, ``loop_kind=
 "checkpointed"``: the event loop is recursively checkpointed with a fixed number of checkpoints,
-so memory does not grow with the run's length, ``benchmarks/grad_memory.py``). With at most
+so memory does not grow with the run's length, ``benchmarks/speed/grad_memory.py``). With at most
 four parameters forward mode is the cheaper one and the default.
 
 Conventions: ``Params`` in radians; derivatives are per radian for phi and phi_s, per unit of
 rho and J (m d^2). Velocities in (g d)^1/2, times in (d/g)^1/2, H_b in grain diameters (layers),
 Gamma_s in (g/d)^1/2. Observables (Eq. (8) and Sec. III B): Q = sum v_n, E = sum v_n^2,
 H_b = 4 Q^2 / (3 E), v_top = v_N, Gamma_s = v_N - v_(N-1) (v_0 = 0: the fixed bottom), and
-``profile`` (v_1..v_N). A pile at rest has H_b = 0 with zero gradient (never NaN).
+``profile`` (v_1..v_N). A pile at rest has H_b = 0 with zero gradient (never NaN). The table
+of observables, parameters and units is ``granjax.sensitivity.table``.
 """
 
 from __future__ import annotations
@@ -62,92 +64,36 @@ import numpy as np
 from jax import lax
 
 from .. import exact
+from ..drivers import SimulationError, batch_lengths, check_inputs, run_pile
 from ..integrators import naive, stickslip
 from ..integrators.loops import while_loop
-from ..drivers import SimulationError, check_inputs, run_pile
+from ..observables import sem
 from ..params import Params, RunSpec
 from ..system import make_system
+from . import shadowing
+from .table import (
+    ENSEMBLE_OBSERVABLES,
+    METHODS,
+    PARAMETERS,
+    UNITS,
+    as_float,
+    check_observable,
+    check_wrt,
+    flow_measures,
+    observable_of,
+)
 
-__all__ = ["OBSERVABLES", "PARAMETERS", "METHODS", "UNITS", "flow_measures", "observable_of",
-           "observables_of", "one_grain_observables", "one_grain_jacobian", "mean_observable",
+__all__ = ["observables_of", "one_grain_observables", "one_grain_jacobian", "mean_observable",
            "gradient", "smooth_weight", "naive_step", "one_grain_table", "CHECKPOINTS"]
 
-OBSERVABLES = ("H_b", "Q", "E", "v_top", "Gamma_s", "profile")
-"""Observables with a gradient: functions of the mean velocity profile (``profile`` is the
-profile itself, shape (N,))."""
-
-PARAMETERS = ("phi", "rho", "J", "phi_s")
-"""Parameters a gradient is taken with respect to (phi, phi_s in radians)."""
-
-METHODS = ("auto", "periodic", "trajectory", "fd", "windowed", "closed_form")
-
-UNITS = {
-    "H_b": "grain diameters (layers)", "Q": "d (g d)^1/2 (sum of layer velocities)",
-    "E": "g d (sum of squared layer velocities)", "v_top": "(g d)^1/2",
-    "Gamma_s": "(g/d)^1/2 (v_N - v_(N-1))", "profile": "(g d)^1/2 per layer",
-    "phi": "per rad", "phi_s": "per rad", "rho": "per unit rho", "J": "per unit J (m d^2)",
-}
-"""Units of each observable and of a derivative with respect to each parameter."""
-
 CHECKPOINTS = 1024
-"""Checkpoints of the reverse-mode event loop (``equinox.internal.while_loop``, recursive
-checkpointing): a fixed number, so memory does not grow with the run's length (``CHECKPOINTS``
-copies of the loop's carry, whose largest part is the N x N matrix P: roughly
+"""Checkpoints of the reverse-mode event loop (``granjax.integrators.loops.while_loop``: equinox's
+recursive checkpointing): a fixed number, so memory does not grow with the run's length
+(``CHECKPOINTS`` copies of the loop's carry, whose largest part is the N x N matrix P: roughly
 1024 x 8 (N^2 + 12 N) bytes, i.e. well under 1 MB at N = 1 (measured 0.7 MB peak,
-``benchmarks/grad_memory.py``) and ~20 MB at N = 50 (estimate)). Up to
-(c + 1)(c + 2) / 2 ~ 5e5 sub-steps (T ~ 5000 time units at dt = 0.01) the backward pass
-recomputes each step about once; longer runs recompute more (time, not memory, grows)."""
-
-_E_TINY = 1e-300
-
-
-# ------------------------------------------------------------------ traceable observables
-
-def flow_measures(v) -> dict:
-    """Traceable, differentiable flow measures of a mean profile v (..., N), bottom first.
-
-    The same definitions as ``granjax.observables.flow_measures`` (which is NumPy): Q, E,
-    H_b = 4 Q^2 / (3 E) (0 with zero gradient when E = 0), v_top = v_N,
-    Gamma_s = v_N - v_(N-1) (v_0 = 0), profile = v."""
-    v = jnp.asarray(v)
-    Q = jnp.sum(v, -1)
-    E = jnp.sum(v * v, -1)
-    moving = E > _E_TINY
-    Hb = jnp.where(moving, 4.0 * Q * Q / (3.0 * jnp.where(moving, E, 1.0)), 0.0)
-    vN = v[..., -1]
-    vNm1 = v[..., -2] if v.shape[-1] > 1 else jnp.zeros_like(vN)
-    return dict(H_b=Hb, Q=Q, E=E, v_top=vN, Gamma_s=vN - vNm1, profile=v)
-
-
-def observable_of(name: str, v):
-    """One observable of a mean profile v (see ``flow_measures``)."""
-    _check_observable(name)
-    return flow_measures(v)[name]
-
-
-def _check_observable(name):
-    if name not in OBSERVABLES:
-        raise ValueError(f"observable = {name!r} must be one of {', '.join(OBSERVABLES)}")
-
-
-def _check_wrt(wrt) -> tuple[str, ...]:
-    if isinstance(wrt, str):
-        wrt = tuple(w.strip() for w in wrt.split(",") if w.strip())
-    wrt = tuple(wrt)
-    if not wrt:
-        raise ValueError(f"wrt = (none) must name at least one of {', '.join(PARAMETERS)}")
-    for w in wrt:
-        if w not in PARAMETERS:
-            raise ValueError(f"wrt = {w!r} must be among {', '.join(PARAMETERS)}")
-    if len(set(wrt)) != len(wrt):
-        raise ValueError(f"wrt = {','.join(wrt)} names a parameter twice")
-    return wrt
-
-
-def _float_params(params: Params) -> Params:
-    c = lambda x: jnp.asarray(x, jnp.result_type(float))
-    return Params(N=params.N, phi=c(params.phi), phi_s=c(params.phi_s), rho=c(params.rho),
-                  J=c(params.J))
+``benchmarks/speed/grad_memory.py``) and ~20 MB at N = 50 (estimate)). Up to (c + 1)(c + 2) / 2
+~ 5e5 sub-steps (T ~ 5000 time units at dt = 0.01) the backward pass recomputes each step about
+once; longer runs recompute more (time, not memory, grows)."""
 
 
 def _keys(run: RunSpec, key=None):
@@ -170,9 +116,20 @@ def observables_of(params: Params, run: RunSpec, key=None, *, loop_kind: str = "
 
     This is the average over a *finite* window; for the chaotic pile its derivative grows like
     exp(lambda t_average) and is not the derivative of the long-time average (module docstring).
-    """
-    from ..drivers import batch_lengths
 
+    Args:
+        params: ``Params`` (radians; traced values allowed).
+        run: ``RunSpec`` (dt, t_transient, t_average in (d/g)^1/2, replicas R, batches B,
+            seed, integrator).
+        key: a ``jax.random`` key (default ``PRNGKey(run.seed)``; replica r uses
+            ``fold_in(key, r)``).
+        loop_kind: "lax" (forward mode) or "checkpointed" (reverse mode).
+
+    Returns:
+        dict: the ``OBSERVABLES`` of the replica-mean profile (``flow_measures``: scalars,
+        ``profile`` (N,)), ``v_replicas`` (R, N) and ``v_batches`` (R, B, N), velocities in
+        (g d)^1/2.
+    """
     lengths = np.asarray(batch_lengths(run), float) * run.dt
     total = float(lengths.sum())
 
@@ -199,7 +156,14 @@ def smooth_weight(s):
 
     Every derivative vanishes at both ends, so the window's average of a periodic signal
     converges faster than any power of (period / window), and so does its parameter derivative
-    (the phase term of a fixed window is suppressed)."""
+    (the phase term of a fixed window is suppressed).
+
+    Args:
+        s: the time through the window, (t - t0) / (t1 - t0) (dimensionless, any shape).
+
+    Returns:
+        the (unnormalised) weight, same shape as ``s``, dimensionless; traceable.
+    """
     inside = (s > 0) & (s < 1)
     ss = jnp.where(inside, s, 0.5)
     return jnp.where(inside, jnp.exp(-1.0 / (ss * (1.0 - ss))), 0.0)
@@ -300,10 +264,21 @@ def _one_grain_replica(params: Params, key, dyn, n_tr, n_end, statics):
 
 
 def naive_step(sys, theta, omega, k, dt):
-    """One step of the naive scheme: ``granjax.naive.step`` (classical RK4 of theta'' =
-    K^-1 W g(theta, theta') with the force of the current cell, then theta wrapped into
-    [-phi_s, phi_s), k += hops), without the dissipated-energy component. Runs under
-    ``jax.jvp`` / ``jax.jacfwd``. Returns (theta, omega, k)."""
+    """One step of the naive scheme: ``granjax.integrators.naive.step`` (classical RK4 of
+    theta'' = K^-1 W g(theta, theta') with the force of the current cell, then theta wrapped
+    into [-phi_s, phi_s), k += hops), without the dissipated-energy component. Runs under
+    ``jax.jvp`` / ``jax.jacfwd``.
+
+    Args:
+        sys: the pile's ``System`` (``granjax.system.make_system``), N layers.
+        theta: angles (N,), radians.
+        omega: angular velocities (N,), radians per (d/g)^1/2.
+        k: trap indices (N,) (float; counts of the hops).
+        dt: time step, in (d/g)^1/2.
+
+    Returns:
+        (theta (N,), omega (N,), k (N,)) after the step, in the same units.
+    """
     th, om, k, _ = naive.step(sys, theta, omega, k, jnp.zeros((), theta.dtype), dt)
     return th, om, k
 
@@ -379,7 +354,21 @@ def one_grain_observables(params: Params, run: RunSpec, key=None, *, loop_kind: 
 
     With ``run.method == "naive"`` the same start is integrated by the naive scheme
     (``naive_step``: fixed-step RK4, angles wrapped; forward mode only): ``v_fixed`` and
-    ``v_smooth`` exist, the whole-period entries are NaN (no crossing is located)."""
+    ``v_smooth`` exist, the whole-period entries are NaN (no crossing is located).
+
+    Args:
+        params: ``Params`` with N = 1 (radians; traced values allowed).
+        run: ``RunSpec`` (dt, t_transient, t_average in (d/g)^1/2, replicas R, seed,
+            omega0, v_catch, theta_catch; method "stickslip" or "naive").
+        key: a ``jax.random`` key (default ``PRNGKey(run.seed)``).
+        loop_kind: "lax" (forward mode) or "checkpointed" (reverse mode).
+        checkpoints: checkpoints of the reverse-mode loop (``CHECKPOINTS``).
+
+    Returns:
+        dict of arrays: ``v_periodic``, ``v_half1``, ``v_half2``, ``v_fixed``, ``v_smooth``
+        (scalars, replica means, (g d)^1/2), the same per replica as ``*_replicas`` (R,),
+        and the counters ``periods``, ``hops``, ``catches``, ``stalled`` (sums over replicas).
+    """
     if params.N != 1:
         raise ValueError(f"N = {params.N} : the periodic orbit (whole-period averages) is for "
                          "N = 1; use method 'trajectory' or 'windowed' for a pile")
@@ -430,8 +419,20 @@ def mean_observable(params: Params, run: RunSpec, observable: str, key=None, *,
     "closed_form" (N = 1, ``granjax.exact``). Use under ``jax.jacfwd`` with ``loop_kind="lax"``
     and under ``jax.grad`` with ``loop_kind="checkpointed"`` (``checkpoints``: see
     ``CHECKPOINTS``); ``jax.vmap`` over parameters works.
-    Returns a scalar (or (N,) for ``profile``)."""
-    _check_observable(observable)
+    Args:
+        params: ``Params`` (radians; traced values allowed).
+        run: ``RunSpec`` (dt, durations in (d/g)^1/2, replicas, seed, integrator).
+        observable: one of ``OBSERVABLES``.
+        key: a ``jax.random`` key (default ``PRNGKey(run.seed)``).
+        method: "auto", "periodic", "trajectory" or "closed_form" (above).
+        loop_kind: "lax" (forward mode) or "checkpointed" (reverse mode).
+        checkpoints: checkpoints of the reverse-mode loop.
+
+    Returns:
+        the observable, a scalar (or (N,) for ``profile``), in ``UNITS[observable]``; its
+        derivatives are per radian for phi and phi_s, per unit for rho and J.
+    """
+    check_observable(observable)
     m = _auto_method(params, method)
     if m == "windowed":
         raise ValueError("mean_observable has no 'windowed' variant (its estimator is not a "
@@ -447,21 +448,15 @@ def mean_observable(params: Params, run: RunSpec, observable: str, key=None, *,
     return observables_of(params, run, key, loop_kind=loop_kind)[observable]
 
 
-def _sem(x, axis=0):
-    x = np.asarray(x, float)
-    n = x.shape[axis]
-    return x.std(axis=axis, ddof=1) / math.sqrt(n) if n >= 2 else np.full(
-        np.delete(x.shape, axis), np.nan)
-
-
 def gradient(params: Params, run: RunSpec, observable: str = "v_top", wrt=PARAMETERS, *,
              method: str = "auto", mode: str = "auto", key=None,
              checkpoints: int = CHECKPOINTS) -> dict:
     """Value and gradient of a flow measure with respect to ``wrt``, with error bars.
 
     Args:
-        params: ``Params`` (radians), one parameter set. run: ``RunSpec`` (dt, durations,
-            replicas, seed; ``run.method`` picks the integrator of method "trajectory").
+        params: ``Params`` (radians), one parameter set.
+        run: ``RunSpec`` (dt, durations in (d/g)^1/2, replicas, seed; ``run.method`` picks
+            the integrator of method "trajectory").
         observable: one of ``OBSERVABLES`` (a scalar one, or ``profile``).
         wrt: names from ``PARAMETERS`` (a sequence or "phi,rho").
         method: "auto" (N = 1: "periodic"; a pile: "fd"), "periodic", "trajectory", "fd",
@@ -470,16 +465,20 @@ def gradient(params: Params, run: RunSpec, observable: str = "v_top", wrt=PARAME
             loop) or "auto" (forward: at most four parameters, so it is the cheaper one;
             reverse for the naive integrator's trajectory gradient, its only mode).
         key: ``jax.random`` key (default ``PRNGKey(run.seed)``; replica r uses fold_in(key, r)).
+        checkpoints: checkpoints of the reverse-mode loop (``CHECKPOINTS``).
 
-    Returns a dict of Python floats (lists for ``profile``): ``value``, ``grad``
-    {name: d value / d name}, ``grad_err`` {name: one standard error, from the spread of the
-    replicas (R >= 2) or of batch means / the two half windows (one replica); None where no
-    estimate exists}, ``units``, ``method``, ``mode``, ``observable``, ``wrt``, ``wall_s``
-    and method-specific entries. Derivatives per radian for phi and phi_s.
-    Raises ``ValueError`` for bad input or (periodic) a grain that does not flow, and
-    ``SimulationError`` for a run or gradient that is not finite; never returns NaN silently."""
-    _check_observable(observable)
-    wrt = _check_wrt(wrt)
+    Returns:
+        a dict of Python floats (lists for ``profile``): ``value`` (in ``UNITS[observable]``),
+        ``grad`` {name: d value / d name} (per radian for phi and phi_s, per unit for rho
+        and J), ``grad_err`` {name: one standard error, from the spread of the replicas
+        (R >= 2) or of batch means / the two half windows (one replica); None where no
+        estimate exists}, ``units``, ``method``, ``mode``, ``observable``, ``wrt``, ``wall_s``
+        and method-specific entries. Raises ``ValueError`` for bad input or (periodic) a grain
+        that does not flow, and ``SimulationError`` for a run or gradient that is not finite;
+        never returns NaN silently.
+    """
+    check_observable(observable)
+    wrt = check_wrt(wrt)
     if np.ndim(params.phi) != 0:
         raise ValueError("gradient takes one parameter set (scalar phi)")
     m = _auto_method(params, method)
@@ -532,7 +531,7 @@ def _err_or_none(x):
 
 
 def _args_of(params: Params, wrt):
-    p = _float_params(params)
+    p = as_float(params)
     return p, {w: getattr(p, w) for w in wrt}
 
 
@@ -559,11 +558,24 @@ def _one_grain_value_and_jac(p, keys, dyn, n_tr, n_end, statics, mode):
 def one_grain_jacobian(params: Params, run: RunSpec, key=None, *, mode: str = "forward",
                        checkpoints: int = CHECKPOINTS):
     """``one_grain_observables`` and the Jacobian of its velocities with respect to all four
-    parameters, in one compiled pass: returns (values, jac) with jac[name][param] (numpy;
-    per radian for phi, phi_s). ``mode``: "forward" (``jax.jacfwd``) or "reverse"
-    (``jax.jacrev`` through the checkpointed loop). One compilation serves every run length,
-    dt, seed and parameter value (they are traced); only N = 1, the number of replicas, the
-    mode and ``checkpoints`` fix the compiled code."""
+    parameters, in one compiled pass. One compilation serves every run length, dt, seed and
+    parameter value (they are traced); only N = 1, the number of replicas, the mode and
+    ``checkpoints`` fix the compiled code.
+
+    Args:
+        params: ``Params`` with N = 1 (radians).
+        run: ``RunSpec`` (as ``one_grain_observables``).
+        key: a ``jax.random`` key (default ``PRNGKey(run.seed)``).
+        mode: "forward" (``jax.jacfwd``) or "reverse" (``jax.jacrev`` through the
+            checkpointed loop; not for the naive integrator).
+        checkpoints: checkpoints of the reverse-mode loop.
+
+    Returns:
+        (values, jac): values the dict of ``one_grain_observables`` (numpy), jac[name][param]
+        the derivative of each velocity entry ``v_*`` (scalars; ``*_replicas``: (R,)) with
+        respect to each of ``PARAMETERS``, in (g d)^1/2 per radian for phi and phi_s, per
+        unit for rho and J.
+    """
     if params.N != 1:
         raise ValueError(f"N = {params.N} : the periodic orbit (whole-period averages) is for "
                          "N = 1; use method 'trajectory' or 'windowed' for a pile")
@@ -576,7 +588,7 @@ def one_grain_jacobian(params: Params, run: RunSpec, key=None, *, mode: str = "f
     dyn, n_tr, n_end = _one_grain_dyn(run)
     statics = (("naive",) if run.method == "naive" else
                ("lax" if mode == "forward" else "checkpointed", checkpoints))
-    val, jac = _one_grain_value_and_jac(_float_params(params), _keys(run, key), dyn,
+    val, jac = _one_grain_value_and_jac(as_float(params), _keys(run, key), dyn,
                                         *_lengths(run, n_tr, n_end), statics, mode)
     return (jax.tree_util.tree_map(np.asarray, val), jax.tree_util.tree_map(np.asarray, jac))
 
@@ -600,8 +612,7 @@ def _periodic(params, run, observable, wrt, mode, key, checkpoints):
     vals, jac = one_grain_jacobian(params, run, key, mode=mode, checkpoints=checkpoints)
     if (not np.isfinite(vals["v_periodic"]).all() or float(vals["periods"]) < 2 * run.replicas
             or int(vals["catches"]) > 0):
-        from ..exact import one_grain_threshold
-        thr = math.degrees(float(one_grain_threshold(params.phi_s, params.rho, params.J)))
+        thr = math.degrees(float(exact.one_grain_threshold(params.phi_s, params.rho, params.J)))
         raise ValueError(
             f"phi = {math.degrees(float(params.phi)):g} deg: the grain was caught in a trap or "
             f"made fewer than two whole periods in the window (t_average = {run.t_average:g}); "
@@ -614,7 +625,7 @@ def _periodic(params, run, observable, wrt, mode, key, checkpoints):
         _, grad[w] = _chain(observable, vals["v_periodic"], jac["v_periodic"][w])
         if run.replicas >= 2:
             _, dr = _chain(observable, vals["v_periodic_replicas"], jac["v_periodic_replicas"][w])
-            err[w] = _err_or_none(_sem(dr))
+            err[w] = _err_or_none(sem(dr))
         else:
             _, d1 = _chain(observable, vals["v_half1"], jac["v_half1"][w])
             _, d2 = _chain(observable, vals["v_half2"], jac["v_half2"][w])
@@ -646,10 +657,10 @@ def _trajectory(params, run, observable, wrt, mode, key):
     grad = {w: _tolist(jac["value"][w]) for w in wrt}
     n_bat = np.shape(vals["bat"])[0]
     if run.replicas >= 2:
-        err = {w: _err_or_none(_sem(jac["rep"][w])) for w in wrt}
+        err = {w: _err_or_none(sem(jac["rep"][w])) for w in wrt}
         src = f"{run.replicas} replicas"
     elif n_bat >= 2:
-        err = {w: _err_or_none(_sem(jac["bat"][w])) for w in wrt}
+        err = {w: _err_or_none(sem(jac["bat"][w])) for w in wrt}
         src = f"{n_bat} batch means"
     else:
         err = {w: None for w in wrt}
@@ -680,26 +691,23 @@ def _closed_form(params, observable, wrt):
 
 
 def _shadowing(method, params, run, observable, wrt, key):
-    """``granjax.shadowing.fd_gradient`` ("fd") or ``windowed_gradient`` ("windowed")
-    (imported lazily: the module builds on this one)."""
-    if observable not in ("H_b", "Q", "v_top", "Gamma_s"):
-        raise ValueError(f"observable = {observable!r}: method {method!r} supports H_b, Q, "
-                         "v_top, Gamma_s")
+    """``granjax.sensitivity.shadowing.fd_gradient`` ("fd") or ``windowed_gradient``
+    ("windowed")."""
+    if observable not in ENSEMBLE_OBSERVABLES:
+        raise ValueError(f"observable = {observable!r}: method {method!r} supports "
+                         f"{', '.join(ENSEMBLE_OBSERVABLES)}")
     name = "fd_gradient" if method == "fd" else "windowed_gradient"
-    try:
-        import importlib
-
-        estimator = getattr(importlib.import_module(f"{__package__}.shadowing"), name)
-    except (ImportError, AttributeError) as e:
+    estimator = getattr(shadowing, name, None)
+    if estimator is None:  # a stripped installation (the CLI exits 2 with this message)
         raise NotImplementedError(
-            f"method {method!r} needs granjax.shadowing.{name}, which is not "
-            f"available in this installation ({e}); use --method trajectory for a short "
-            "horizon (not the gradient of the long-time average)") from None
+            f"method {method!r} needs granjax.sensitivity.shadowing.{name}, which is not "
+            "available in this installation; use --method trajectory for a short horizon (not "
+            "the gradient of the long-time average)")
     out = estimator(params, run, observable, list(wrt), key=key)
     res = dict(value=_tolist(out["value"]),
                grad={w: _tolist(out["grad"][w]) for w in wrt},
                grad_err={w: _err_or_none(out["grad_err"][w]) for w in wrt},
-               error_source=out.get("error_source", f"granjax.shadowing.{name}"))
+               error_source=out.get("error_source", f"granjax.sensitivity.shadowing.{name}"))
     if "value_err" in out:
         res["value_err"] = _err_or_none(out["value_err"])
     return res
@@ -712,7 +720,18 @@ def one_grain_table(phi_deg: float = 24.0, Ts=(50.0, 100.0, 200.0, 400.0), dts=(
     """Markdown table: relative error of d v / d p against the closed-form orbit, for the
     whole-period, smooth-window and fixed-window averages (stick-slip, forward mode) and the
     naive scheme's smooth window, one grain at ``phi_deg`` (reference case otherwise).
-    ``docs/sensitivities.md`` shows it, made by the command given there."""
+    ``docs/sensitivities.md`` shows it, made by the command given there.
+
+    Args:
+        phi_deg: inclination, in degrees.
+        Ts: averaging windows t_average, in (d/g)^1/2.
+        dts: time steps of the stick-slip runs, in (d/g)^1/2.
+        naive_dts: time steps of the naive runs, in (d/g)^1/2.
+        t_transient: transient, in (d/g)^1/2.
+
+    Returns:
+        the Markdown table (str), one row per integrator, dt, T and average.
+    """
     p = Params.from_degrees(N=1, phi=phi_deg)
     ref = _closed_form(p, "v_top", PARAMETERS)
     g_ex = ref["grad"]

@@ -1,6 +1,6 @@
 """How the statistics depend on the catch tolerances (theta_catch, v_catch).
 
-    python -m benchmarks.catch_sensitivity
+    python -m benchmarks.accuracy.catch_sensitivity
 
 N = 20, phi = 20 deg, reference case, dt = 0.01, 8 replicas (seed 11), transient 1000 and
 average 1000 time units per replica. Prints H_b, Gamma_s and the top-layer velocity with
@@ -10,6 +10,7 @@ method at dt = 0.01 and 0.001 for comparison.
 
 from __future__ import annotations
 
+import argparse
 import time
 
 import jax
@@ -17,7 +18,9 @@ import jax
 SETTINGS = [(1e-4, 1e-3), (3e-4, 1e-3), (1e-3, 1e-3), (0.0, 0.03)]
 
 
-def main():
+def main(argv=None):
+    argparse.ArgumentParser(prog="python -m benchmarks.accuracy.catch_sensitivity", description=__doc__,
+                            formatter_class=argparse.RawDescriptionHelpFormatter).parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     import granjax as g
 

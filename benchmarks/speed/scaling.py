@@ -29,12 +29,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from granjax import model
-from granjax.integrators import naive
 from granjax.params import Params, dt_stability_limit
-from granjax.ramp import with_angle
 from granjax.system import ChainInverse, make_system
 
-from .common import block, environment, log, write_outputs
+from ..common import block, environment, log, write_outputs
 from .throughput import advance_naive_batch, batch_angles, naive_state, random_start
 
 FULL = dict(Ns=[10, 20, 50, 100, 200, 500, 1000], batches=[1, 16], work_s=0.15, reps=3,

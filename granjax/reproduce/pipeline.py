@@ -1,0 +1,129 @@
+"""``granjax reproduce`` end to end: run the stages of the chosen figures, write every figure
+(``granjax.figdata``), comparison.md and summary.json; ``refit`` redoes the guideline fits of
+Figs. 8-10 from their data alone."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from ..figdata import load_figure, redraw, write_data, write_figure
+from ..fits import fit_set
+from ..provenance import git_revision, jsonable, versions
+from .comparison import comparison
+from .config import COMPILE_S, FIG_SETS, TITLES, config, estimate, parse_only
+from .figures import build
+from .stages import Reproduction
+
+__all__ = ["PAPER", "run", "refit"]
+
+PAPER = "Andreotti & Douady, Phys. Rev. E 63, 031305 (2001)"
+"""The paper reproduced (recorded in every meta.json)."""
+
+
+def _utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M:%S UTC")
+
+
+def run(out, *, quick: bool, only=None, dt: float = 0.01, seed: int = 0, progress: bool = True,
+        resume: bool = False, cmd: str = "", log=None, cfg: dict | None = None) -> dict:
+    """Run the stages of the chosen figures and write everything under ``out``:
+    ``out/X/{X.png, data.npz, data.csv, meta.json}`` per figure X, ``out/comparison.md`` and
+    ``out/summary.json``.
+
+    Args:
+        out: output folder (created).
+        quick: ``config(quick)``: a smoke test (minutes) or the paper's statistics (hours).
+        only: figure names (a ``--only`` string, a sequence, or None for all).
+        dt: time step (time units).
+        seed: random starts.
+        progress: draw progress bars (stderr).
+        resume: continue each stage from its checkpoint in ``out/.state``.
+        cmd: the command line, recorded in meta.json and comparison.md.
+        log: a writable text stream for messages (default stderr).
+        cfg: settings that override ``config(quick, dt, seed)`` (e.g. ``tiny_config()`` in
+            tests).
+
+    Returns:
+        dict: the summary (also summary.json): mode, figures, stage_wall_s ({stage: s}),
+        wall_s (s), plan (``estimate``), versions, git, command.
+    """
+    figs = parse_only(only) if isinstance(only, (str, type(None))) else tuple(only)
+    log = log or sys.stderr
+    cfg = cfg or config(quick, dt=dt, seed=seed)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rep = Reproduction(cfg, out, progress=progress, resume=resume, log=log)
+    plan = estimate(cfg, figs)
+    log.write(f"granjax reproduce ({cfg['mode']}): {len(figs)} figures, {len(plan)} stages, "
+              f"estimated {sum(r['estimate_s'] for r in plan) + COMPILE_S * len(plan):.0f} s\n")
+    ver, git = versions(), git_revision()
+    metas = {}
+    for fig in figs:
+        arrays, table, info = build(rep, fig)
+        meta = dict(figure=fig, title=TITLES[fig], paper=PAPER,
+                    mode=cfg["mode"], command=cmd, method="stickslip", precision="float64",
+                    dt=cfg["dt"], seed=cfg["seed"], units=dict(angles="deg", time="(d/g)^1/2",
+                                                               velocity="(g d)^1/2",
+                                                               ramp_rate="rad per time unit"),
+                    versions=ver, git=git, date=_utc_now(),
+                    stage_wall_s={k: v for k, v in rep.walls.items()}, **info)
+        png = write_figure(out, fig, arrays, table, meta)
+        metas[fig] = meta
+        log.write(f"  wrote {png}\n")
+    wall = time.perf_counter() - t0
+    (out / "comparison.md").write_text(comparison(metas, cmd, cfg["mode"]))
+    summary = dict(mode=cfg["mode"], figures=list(figs), stage_wall_s=rep.walls, wall_s=wall,
+                   plan=plan, versions=ver, git=git, command=cmd)
+    (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=1))
+    log.write(f"granjax reproduce: done in {wall:.1f} s wall ("
+              + ", ".join(f"{k} {v:.1f} s" for k, v in rep.walls.items()) + f"); see {out / 'comparison.md'}\n")
+    return summary
+
+
+def refit(out) -> list[Path]:
+    """Recompute the guideline fits of the parameter-set figures (Figs. 8-10) from their data
+    and rewrite their data, meta and PNG, then ``out/comparison.md`` from every figure's
+    meta.json. No simulation.
+
+    Args:
+        out: the folder of a ``run``.
+
+    Returns:
+        list: the PNGs rewritten (Paths).
+    """
+    out = Path(out)
+    pngs = []
+    for fig in FIG_SETS:
+        if not (out / fig / "data.npz").is_file():
+            continue
+        _, arrays, meta = load_figure(out / fig)
+        N = meta["settings"]["stage"]["N"]
+        for name in np.asarray(arrays["sets"]).tolist():
+            use, fit = fit_set(arrays[f"{name}_phis"], arrays[f"{name}_H_b"],
+                               arrays[f"{name}_H_b_err"], arrays[f"{name}_flowing"], N)
+            arrays[f"{name}_fit_used"] = use
+            arrays.pop(f"{name}_fit", None)
+            if fit:
+                arrays[f"{name}_fit"] = np.array([fit["alpha"], fit["alpha_err"], fit["phi_c"],
+                                                  fit["phi_c_err"]])
+            num = meta["numbers"][name]
+            num["fit"] = fit
+            num["finite_depth_range_deg"] = (fit["phi_c"] - num["phi_d_deg"]) \
+                if fit and num.get("phi_d_deg") is not None else None
+        meta["title"] = TITLES[fig]
+        meta["refit"] = dict(date=_utc_now(), git=git_revision())
+        write_data(out / fig, arrays, meta)
+        pngs.append(redraw(out / fig))
+    metas = {f: load_figure(out / f)[2] for f in TITLES if (out / f / "meta.json").is_file()}
+    if metas:
+        any_meta = next(iter(metas.values()))
+        (out / "comparison.md").write_text(comparison(metas, any_meta.get("command", ""),
+                                                      any_meta.get("mode", "")))
+    return pngs
