@@ -11,6 +11,7 @@ Angles in degrees, times in (d/g)^1/2, velocities in (g d)^1/2, depths in grain 
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -23,7 +24,7 @@ from .config import FIG_SETS, SETS
 from .stages import Reproduction
 
 __all__ = ["BUILDERS", "builder", "build", "build_fig3", "build_fig4", "build_fig5",
-           "build_fig6", "build_fig7", "build_fig8", "build_fig9", "build_fig10",
+           "build_fig6", "build_fig7", "build_parameter_sets",
            "build_fig11", "build_hysteresis", "build_metastable", "build_full_compare"]
 
 BUILDERS: dict = {}
@@ -316,44 +317,23 @@ def build_fig7(rep: Reproduction) -> tuple[dict, dict, dict]:
         run=prof["run"]))
 
 
-@builder("fig8")
-def build_fig8(rep: Reproduction) -> tuple[dict, dict, dict]:
-    """Fig. 8: flow depth H_b for rho = 1 and 2, with the guideline fit
+def build_parameter_sets(rep: Reproduction, fig: str) -> tuple[dict, dict, dict]:
+    """Figs. 8-10: flow depth H_b of the parameter sets of ``FIG_SETS[fig]`` (Fig. 8: rho = 1
+    and 2; Fig. 9: phi_s = 35 to 50 deg; Fig. 10: J = 0.25 to 1), each with the guideline fit
     alpha sin(phi) / sin(phi_c - phi) (``granjax.fits.fit_set``).
 
     Args:
-        rep: the ``Reproduction`` (stages ``("set", name)`` of ``FIG_SETS["fig8"]``).
+        rep: the ``Reproduction`` (stages ``("set", name)`` of ``FIG_SETS[fig]``).
+        fig: ``"fig8"``, ``"fig9"`` or ``"fig10"``.
 
     Returns:
         tuple: (arrays, table, info) as ``build``.
     """
-    return _sets_figure(rep, "fig8")
+    return _sets_figure(rep, fig)
 
 
-@builder("fig9")
-def build_fig9(rep: Reproduction) -> tuple[dict, dict, dict]:
-    """Fig. 9: flow depth H_b for phi_s = 35 to 50 deg, with the guideline fit.
-
-    Args:
-        rep: the ``Reproduction`` (stages ``("set", name)`` of ``FIG_SETS["fig9"]``).
-
-    Returns:
-        tuple: (arrays, table, info) as ``build``.
-    """
-    return _sets_figure(rep, "fig9")
-
-
-@builder("fig10")
-def build_fig10(rep: Reproduction) -> tuple[dict, dict, dict]:
-    """Fig. 10: flow depth H_b for J = 0.25 to 1, with the guideline fit.
-
-    Args:
-        rep: the ``Reproduction`` (stages ``("set", name)`` of ``FIG_SETS["fig10"]``).
-
-    Returns:
-        tuple: (arrays, table, info) as ``build``.
-    """
-    return _sets_figure(rep, "fig10")
+for _fig in ("fig8", "fig9", "fig10"):  # one builder, three figures
+    builder(_fig)(functools.partial(build_parameter_sets, fig=_fig))
 
 
 @builder("fig11")
