@@ -302,14 +302,20 @@ def _threshold_scalar(phi_s, rho, J):
 def one_grain_u(theta, phi, phi_s, rho, J):
     """u(theta) = theta'^2 on the periodic downhill orbit of one grain (Eq. (7), N = 1).
 
-    Args (radians for all angles; broadcast against each other):
-        theta: angle of the grain on the bump beneath, in [-phi_s, phi_s].
-        phi: incline angle. phi_s: static angle (grain spacing 2 sin(phi_s)).
-        rho: quadratic-friction coefficient, > 0. J: moment of inertia (units m d^2).
+    The closed form of the module docstring. Jitted; every argument may be traced (``vmap``,
+    ``grad``) and they broadcast against each other.
+
+    Args:
+        theta: angle of the grain on the bump beneath, rad, in [-phi_s, phi_s].
+        phi: incline angle, rad.
+        phi_s: static angle, rad (grain spacing 2 sin(phi_s)).
+        rho: quadratic-friction coefficient, > 0.
+        J: moment of inertia of the grain about its diameter, units m d^2.
     Returns:
-        theta'^2 in rad^2 per time unit^2 (time unit (d/g)^1/2). It is the closed form of the
-        module docstring; it can be negative where no orbit exists (see :func:`one_grain_flows`)
-        and is inf/NaN for rho = 0 (no periodic orbit without dissipation).
+        Array of the broadcast shape: theta'^2 in rad^2 per time unit^2 (time unit (d/g)^1/2).
+        It is the closed form of the module docstring; it can be negative where no orbit exists
+        (see :func:`one_grain_flows`) and is inf/NaN for rho = 0 (no periodic orbit without
+        dissipation).
     """
     theta, phi, phi_s, rho, J = _as_float(theta, phi, phi_s, rho, J)
     return _u(theta, phi, phi_s, rho, J)
@@ -323,6 +329,17 @@ def one_grain_min_u(phi, phi_s, rho, J):
     below the top of the bump, theta = phi, for phi < phi_s). Positive iff the orbit exists
     (for rho > 0); exactly zero at the threshold, where the minimum is at theta = phi.
     Angles in radians; broadcasts; differentiable.
+
+    Jitted; every argument may be traced.
+
+    Args:
+        phi: incline angle, rad.
+        phi_s: static angle, rad, > 0.
+        rho: quadratic-friction coefficient, > 0.
+        J: moment of inertia of the grain, units m d^2, > -1.
+    Returns:
+        Array of the broadcast shape of the arguments: min u, rad^2 per time unit^2; for rho > 0,
+        <= 0 where no orbit exists (phi at or below :func:`one_grain_threshold`).
     """
     phi, phi_s, rho, J = _as_float(phi, phi_s, rho, J)
     return jnp.vectorize(_min_u_scalar)(phi, phi_s, rho, J)
@@ -337,6 +354,16 @@ def one_grain_flows(phi, phi_s, rho, J):
     i.e. phi > :func:`one_grain_threshold`; for phi >= phi_s there is no trap and it flows.
     With rho = 0 there is no periodic orbit (the grain accelerates forever): False.
     Angles in radians; valid for -pi/2 < phi < pi/2.
+
+    Jitted; every argument may be traced (the result is not differentiable: it is boolean).
+
+    Args:
+        phi: incline angle, rad, in (-pi/2, pi/2).
+        phi_s: static angle, rad.
+        rho: quadratic-friction coefficient.
+        J: moment of inertia of the grain, units m d^2.
+    Returns:
+        Bool array of the broadcast shape of the arguments.
     """
     phi, phi_s, rho, J = _as_float(phi, phi_s, rho, J)
     return _flows_scalar(phi, phi_s, rho, J)
@@ -364,6 +391,16 @@ def one_grain_threshold(phi_s, rho, J):
     phi_d1 rises with rho and phi_s and falls with J (9.27 deg at J = 0, 11.84 deg at rho = 2).
     phi_d1 -> 0 as rho -> 0 (0 is returned for rho = 0); NaN for rho < 0, J <= -1 or
     phi_s <= 0.
+
+    Jitted; every argument may be traced.
+
+    Args:
+        phi_s: static angle, rad, in (0, pi/2).
+        rho: quadratic-friction coefficient, >= 0.
+        J: moment of inertia of the grain, units m d^2, > -1.
+    Returns:
+        Array of the broadcast shape of the arguments: phi_d1 in rad, in [0, phi_s); NaN for
+        invalid parameters (never raises).
     """
     phi_s, rho, J = _as_float(phi_s, rho, J)
     return jnp.vectorize(_threshold_scalar)(phi_s, rho, J)
@@ -380,6 +417,20 @@ def one_grain_period(phi, phi_s, rho, J, *, nodes: int = DEFAULT_NODES):
     error is set by rounding in u itself (~1e-13 at 0.01 deg above, ~3e-12 at 1e-4 deg).
     Angles in radians; returns time units (d/g)^1/2; NaN where no orbit exists
     (:func:`one_grain_flows` is False). T diverges logarithmically at the threshold.
+
+    Jitted: phi, phi_s, rho and J may be traced; ``nodes`` is static (a new value compiles anew).
+
+    Args:
+        phi: incline angle, rad.
+        phi_s: static angle, rad.
+        rho: quadratic-friction coefficient, > 0.
+        J: moment of inertia of the grain, units m d^2.
+        nodes: Gauss-Legendre nodes per panel (keyword only, Python int >= 1, static).
+    Returns:
+        Array of the broadcast shape of phi, phi_s, rho and J: the period in time units
+        (d/g)^1/2, i.e. the time to descend by one bottom grain; NaN where no orbit exists.
+    Raises:
+        ValueError: if ``nodes`` < 1.
     """
     x, w = _gauss_legendre(int(nodes))
     phi, phi_s, rho, J = _as_float(phi, phi_s, rho, J)
@@ -393,6 +444,20 @@ def one_grain_mean_velocity(phi, phi_s, rho, J, *, nodes: int = DEFAULT_NODES):
 
     Each period the grain advances by one bottom grain, 2 sin(phi_s) grain diameters.
     Angles in radians; grain diameters per time unit (g d)^1/2; NaN where no orbit exists.
+
+    Jitted: phi, phi_s, rho and J may be traced; ``nodes`` is static.
+
+    Args:
+        phi: incline angle, rad.
+        phi_s: static angle, rad.
+        rho: quadratic-friction coefficient, > 0.
+        J: moment of inertia of the grain, units m d^2.
+        nodes: Gauss-Legendre nodes per panel of :func:`one_grain_period` (keyword only, static).
+    Returns:
+        Array of the broadcast shape of phi, phi_s, rho and J: v > 0 in (g d)^1/2; NaN where no
+        orbit exists.
+    Raises:
+        ValueError: if ``nodes`` < 1.
     """
     phi, phi_s, rho, J = _as_float(phi, phi_s, rho, J)
     return 2.0 * jnp.sin(phi_s) / one_grain_period(phi, phi_s, rho, J, nodes=nodes)
@@ -403,6 +468,20 @@ def one_grain_mean_angular_velocity(phi, phi_s, rho, J, *, nodes: int = DEFAULT_
     """Mean theta' = -2 phi_s / T over the orbit (rad per time unit; negative = downhill).
 
     Angles in radians; NaN where no orbit exists.
+
+    Jitted: phi, phi_s, rho and J may be traced; ``nodes`` is static.
+
+    Args:
+        phi: incline angle, rad.
+        phi_s: static angle, rad.
+        rho: quadratic-friction coefficient, > 0.
+        J: moment of inertia of the grain, units m d^2.
+        nodes: Gauss-Legendre nodes per panel of :func:`one_grain_period` (keyword only, static).
+    Returns:
+        Array of the broadcast shape of phi, phi_s, rho and J: mean theta' < 0, rad per time
+        unit (d/g)^-1/2; NaN where no orbit exists.
+    Raises:
+        ValueError: if ``nodes`` < 1.
     """
     phi, phi_s, rho, J = _as_float(phi, phi_s, rho, J)
     return -2.0 * phi_s / one_grain_period(phi, phi_s, rho, J, nodes=nodes)
@@ -415,6 +494,20 @@ def one_grain_mean_velocity_checked(phi, phi_s, rho, J, *, nodes: int = DEFAULT_
     Raises ValueError, naming phi and the threshold phi_d1 in degrees, when the orbit does
     not exist (phi below phi_d1), and for parameters without any periodic orbit
     (rho <= 0, J <= -1, phi_s <= 0) or non-finite input.
+
+    Args:
+        phi: incline angle, rad (concrete; numbers or arrays, broadcast together).
+        phi_s: static angle, rad (concrete).
+        rho: quadratic-friction coefficient (concrete).
+        J: moment of inertia of the grain, units m d^2 (concrete).
+        nodes: Gauss-Legendre nodes per panel of :func:`one_grain_period` (keyword only).
+    Returns:
+        As :func:`one_grain_mean_velocity`: array of the broadcast shape, the mean downhill
+        velocity in (g d)^1/2, finite everywhere.
+    Raises:
+        ValueError: if an argument is not finite; if rho <= 0, J <= -1 or phi_s <= 0 somewhere;
+            if phi is at or below the threshold phi_d1 somewhere (the message names the first
+            such case, in degrees); if ``nodes`` < 1.
     """
     arrays = (np.asarray(a, dtype=float) for a in (phi, phi_s, rho, J))
     phi_np, phi_s_np, rho_np, J_np = np.broadcast_arrays(*arrays)
@@ -453,6 +546,15 @@ def averaged_gravity(phi, phi_s):
 
     (1/(2 phi_s)) [-cos(theta - phi)] from -phi_s to phi_s = (cos(phi_s + phi) - cos(phi_s - phi))
     / (2 phi_s). Angles in radians; dimensionless (units of m g).
+
+    Jitted; both arguments may be traced.
+
+    Args:
+        phi: incline angle, rad.
+        phi_s: static angle, rad, > 0.
+    Returns:
+        Array of the broadcast shape: gbar, dimensionless (units of m g per grain); < 0 for
+        downhill phi > 0.
     """
     phi, phi_s = _as_float(phi, phi_s)
     return -jnp.sin(phi_s) * jnp.sin(phi) / phi_s
@@ -466,6 +568,16 @@ def averaged_rate(phi, phi_s, rho):
     in every layer: theta'_n = -sqrt(sin(phi_s) sin(phi) / (phi_s rho)) (downhill, phi > 0).
     Returns the magnitude, rad per time unit; 0 at phi = 0; NaN for phi < 0 (that flow would be
     uphill, not represented) or rho <= 0 (no steady state). Angles in radians.
+
+    Jitted; every argument may be traced.
+
+    Args:
+        phi: incline angle, rad, >= 0.
+        phi_s: static angle, rad, > 0.
+        rho: quadratic-friction coefficient, > 0.
+    Returns:
+        Array of the broadcast shape: |theta'| >= 0 in rad per time unit (d/g)^-1/2, the same
+        in every layer; NaN for phi < 0 or rho <= 0.
     """
     phi, phi_s, rho = _as_float(phi, phi_s, rho)
     rate2 = jnp.sin(phi_s) * jnp.sin(phi) / (phi_s * rho)
@@ -478,6 +590,16 @@ def averaged_velocity_gradient(phi, phi_s, rho):
     one beneath (a layer advances 2 sin(phi_s) diameters per 2 phi_s of angle).
 
     Angles in radians; per time unit (d/g)^-1/2 (grain diameters per time unit per layer).
+
+    Jitted; every argument may be traced.
+
+    Args:
+        phi: incline angle, rad, >= 0.
+        phi_s: static angle, rad, > 0.
+        rho: quadratic-friction coefficient, > 0.
+    Returns:
+        Array of the broadcast shape: Gamma >= 0, in (g d)^1/2 per layer; NaN where
+        :func:`averaged_rate` is NaN.
     """
     phi, phi_s, rho = _as_float(phi, phi_s, rho)
     return averaged_rate(phi, phi_s, rho) * jnp.sin(phi_s) / phi_s
@@ -490,6 +612,19 @@ def averaged_profile(N: int, phi, phi_s, rho):
     relative velocities of layers 1..n, all equal to Gamma (:func:`averaged_velocity_gradient`).
     N is a Python int (it fixes the shape). Angles in radians. Returns an array of shape
     broadcast(phi, phi_s, rho).shape + (N,), grain diameters per time unit.
+
+    Not jitted itself (N must be concrete); phi, phi_s and rho may be traced.
+
+    Args:
+        N: number of layers (Python int >= 1, static).
+        phi: incline angle, rad, >= 0.
+        phi_s: static angle, rad, > 0.
+        rho: quadratic-friction coefficient, > 0.
+    Returns:
+        Array of shape broadcast(phi, phi_s, rho).shape + (N,): v_n in (g d)^1/2, index 0 the
+        bottom layer (v_1 = Gamma), index N - 1 the surface (v_N = N Gamma).
+    Raises:
+        ValueError: if N < 1.
     """
     N = int(N)
     if N < 1:

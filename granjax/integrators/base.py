@@ -68,43 +68,102 @@ class AbstractIntegrator(eqx.Module):
     @abc.abstractmethod
     def advance(self, sys: System, st: PileState, n_steps, dt) -> PileState:
         """``n_steps`` grid steps of ``dt`` (time units) from ``st``; ``n_steps`` a Python int
-        or a traced integer."""
+        or a traced integer.
+
+        Args:
+            sys: the derived constants (``granjax.system.make_system``).
+            st: the state to advance (from ``init`` or an earlier ``advance`` with the same ``dt``:
+                ``st.step`` counts grid steps of it).
+            n_steps: number of grid steps, a Python int or a traced integer scalar.
+            dt: grid step, time units (d/g)^1/2; a scalar, may be traced.
+        Returns:
+            ``PileState`` at grid step ``st.step + n_steps``, time t = (st.step + n_steps) dt (for a
+            stalled stick-slip run: t where it stalled, with ``stalled`` > 0).
+        """
 
     def end_chunk(self, sys: System, st: PileState) -> PileState:
         """Called by the driver after every chunk (e.g. to refresh a matrix kept by rank-one
-        updates). Default: nothing."""
+        updates). Default: nothing.
+
+        Args:
+            sys: the derived constants.
+            st: the state at the end of the chunk.
+        Returns:
+            The (possibly refreshed) ``PileState``; the default returns ``st``.
+        """
         del sys
         return st
 
     def after_angle_change(self, sys: System, st: PileState) -> PileState:
-        """Called by the ramps after the incline angle in ``sys`` changed. Default: nothing."""
+        """Called by the ramps after the incline angle in ``sys`` changed. Default: nothing.
+
+        Args:
+            sys: the derived constants at the new angle (new phi and trap bounds).
+            st: the state reached at the old angle.
+        Returns:
+            The ``PileState`` made consistent with ``sys`` (stick-slip: the held set settled); the
+            default returns ``st``.
+        """
         del sys
         return st
 
     def stability_limit(self, params, omega0: float) -> float:
         """Estimated largest stable ``dt`` (time units) for concrete ``params``; default:
-        explicit RK4's (``granjax.dt_stability_limit``)."""
+        explicit RK4's (``granjax.dt_stability_limit``).
+
+        Args:
+            params: a ``granjax.Params`` with concrete values (angles in radians).
+            omega0: largest |theta'| expected, rad per time unit.
+        Returns:
+            Python float, time units (d/g)^1/2.
+        """
         return dt_stability_limit(params, omega0)
 
     def energy(self, sys: System, st: PileState):
         """The energy of the state (units m g d): T + U - hop drops, which never increases.
-        Default: Eq. (7)'s (``granjax.model.energy``)."""
+        Default: Eq. (7)'s (``granjax.model.energy``).
+
+        Args:
+            sys: the derived constants.
+            st: the state (theta, omega and k are read).
+        Returns:
+            Scalar energy E, units m g d (batched like ``st`` under ``vmap``).
+        """
         return sys.energy(st.theta, st.omega, st.k)
 
     def outputs(self, st: PileState) -> dict:
         """The counters of a finished run beside the driver's common raw entries. Default:
-        crossings (``n_hops``), catches and slips of a ``PileState``."""
+        crossings (``n_hops``), catches and slips of a ``PileState``.
+
+        Args:
+            st: the final state.
+        Returns:
+            Dict of name -> int32 scalar array (``n_hops``, ``n_catches``, ``n_slips``).
+        """
         return dict(n_hops=st.n_hops, n_catches=st.n_catches, n_slips=st.n_slips)
 
     def make_system(self, params, run) -> System:
         """The derived constants for ``params`` (``run.model``: ``"trap"`` or ``"averaged"``),
-        built inside ``jit`` so that gradients flow."""
+        built inside ``jit`` so that gradients flow.
+
+        Args:
+            params: a ``granjax.Params`` (radians; its float fields may be traced).
+            run: a ``granjax.RunSpec`` (only ``run.model`` is read, a static string).
+        Returns:
+            ``granjax.system.System`` in the default float dtype.
+        """
         return make_system(params, trap=run.model == "trap", dtype=jnp.result_type(float))
 
     def settings(self) -> dict:
         """Every field of the integrator as a plain value, with its ``name``: what fixes its
         numbers (recorded in checkpoints, so that one written with other tolerances is
-        refused)."""
+        refused).
+
+        Returns:
+            Dict: ``"name"`` -> the method's name, each string field -> its value, each float field
+            (the catch tolerances, rad per time unit and rad) -> a Python float; the fields must be
+            concrete (not traced).
+        """
         out = {"name": self.name}
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
@@ -114,7 +173,16 @@ class AbstractIntegrator(eqx.Module):
     def with_loop(self, kind: str) -> "AbstractIntegrator":
         """The same integrator with its loops of ``kind`` (``granjax.integrators.loops``:
         ``"lax"``, or ``"checkpointed"`` for reverse-mode autodiff); an integrator without a
-        ``loop`` field returns itself."""
+        ``loop`` field returns itself.
+
+        Args:
+            kind: one of ``loops.LOOP_KINDS`` (static).
+        Returns:
+            An integrator of the same class (``self`` when nothing changes).
+        Raises:
+            ValueError: if ``kind`` is not one of ``loops.LOOP_KINDS`` (for an integrator with a
+                ``loop`` field).
+        """
         if not hasattr(self, "loop") or self.loop == kind:
             return self
         return dataclasses.replace(self, loop=kind)
@@ -209,6 +277,14 @@ def from_method(method, *, v_catch=V_CATCH, theta_catch=THETA_CATCH) -> Abstract
     """The integrator object for ``method``: a name of ``METHODS`` (built with the catch
     tolerances where the method has them) or an ``AbstractIntegrator``, returned as it is.
 
+    Args:
+        method: a name of ``METHODS`` (``"stickslip"``, ``"naive"``, ``"imex"``) or an
+            ``AbstractIntegrator`` instance.
+        v_catch: catch velocity, rad per time unit (keyword only; used by ``StickSlip`` only).
+        theta_catch: catch excursion, rad (keyword only; used by ``StickSlip`` only).
+    Returns:
+        The ``AbstractIntegrator`` (``method`` itself when it already is one; the tolerances are
+        then ignored).
     Raises:
         ValueError: for an unknown name.
         TypeError: for anything else.

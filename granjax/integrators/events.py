@@ -60,7 +60,23 @@ N_NEWTON = 3
 # ---------------------------------------------------------------- interpolants
 
 def quintic(th0, om0, a0, th1, om1, a1, h):
-    """Coefficients c[0..5] (in tau = s/h in [0, 1]) of the quintic Hermite interpolant."""
+    """Coefficients c[0..5] (in tau = s/h in [0, 1]) of the quintic Hermite interpolant.
+
+    p(tau) = sum_j c[j] tau^j matches theta, theta' and theta'' at both ends of a step of
+    length h (theta' = dp/dtau / h, theta'' = d^2p/dtau^2 / h^2). Also used for the dissipated
+    energy (its value, rate and rate's derivative at both ends).
+
+    Args:
+        th0: theta at the start of the step, rad; (N,) (or any shape, scalars included).
+        om0: theta' at the start, rad per time unit; same shape.
+        a0: theta'' at the start, rad per time unit^2; same shape.
+        th1: theta at the end (the unwrapped trial step), rad; same shape.
+        om1: theta' at the end; same shape.
+        a1: theta'' at the end; same shape.
+        h: length of the step, time units (scalar; may be traced).
+    Returns:
+        (6,) + shape array: c[j] multiplies tau^j (units of theta, e.g. rad).
+    """
     w0, w1 = h * om0, h * om1
     q0, q1 = h * h * a0, h * h * a1
     d = th1 - th0
@@ -71,6 +87,14 @@ def quintic(th0, om0, a0, th1, om1, a1, h):
 
 
 def horner(c, tau):
+    """The polynomial p(tau) = sum_j c[j] tau^j of ``quintic``'s coefficients (Horner's rule).
+
+    Args:
+        c: (6, ...) coefficients, c[j] for tau^j (e.g. (6, N), or (6,) for one layer).
+        tau: normalised time s/h, broadcastable against c[0] (e.g. scalar, (N,) or (m, 1)).
+    Returns:
+        p(tau), of the broadcast shape of c[0] and tau (e.g. theta in rad).
+    """
     p = c[5]
     for j in range(4, -1, -1):
         p = p * tau + c[j]
@@ -78,6 +102,14 @@ def horner(c, tau):
 
 
 def horner_d(c, tau):
+    """The derivative dp/dtau of ``horner``'s polynomial (divided by h: theta', rad per time unit).
+
+    Args:
+        c: (6, ...) coefficients, c[j] for tau^j.
+        tau: normalised time s/h, broadcastable against c[0].
+    Returns:
+        dp/dtau, of the broadcast shape of c[0] and tau.
+    """
     p = 5 * c[5]
     for j in range(4, 0, -1):
         p = p * tau + j * c[j]
@@ -88,7 +120,22 @@ def horner_d(c, tau):
 
 def crossing_candidates(c, phi_s, free):
     """Sample the interpolants at tau = j/m: which free layers leave [-phi_s, phi_s] in the
-    step, and a linear estimate of when. Returns (any, estimated tau per layer, bracket lo)."""
+    step, and a linear estimate of when.
+
+    m = ``N_SAMPLES``. A grazing excursion (out by at most ``GRAZE_TOL`` rad and back inside at
+    the end of the step) does not count.
+
+    Args:
+        c: (6, N) coefficients of the interpolants of theta (``quintic``).
+        phi_s: static angle, rad (scalar).
+        free: (N,) bool, the layers that may cross (the held ones are not).
+    Returns:
+        (any, est, lo, b): ``any`` a bool scalar, some layer leaves; ``est`` (N,) linear estimate
+        of the tau at which each leaves, inf for those that do not; ``lo`` (N,) tau = j/m at
+        the start of the sample interval in which each first is outside (its bracket is
+        [lo, lo + 1/m]); ``b`` (N,) the boundary +phi_s or -phi_s it crosses, rad (``lo`` and
+        ``b`` meaningless where ``est`` is inf).
+    """
     m = N_SAMPLES
     taus = jnp.arange(0, m + 1, dtype=c.dtype) / m
     vals = horner(c[:, None, :], taus[:, None])  # (m + 1, N); row 0 is theta0
@@ -116,7 +163,18 @@ def first_crossing(c, phi_s, free):
     earliest is chosen: a layer sitting on its trap point after re-indexing can bounce back
     out late in its first sample interval, so coarse estimates cannot order the events.
     The event time's gradient comes from the implicit function theorem.
-    Returns (tau, layer, boundary) with tau = inf when no layer leaves."""
+    Returns (tau, layer, boundary) with tau = inf when no layer leaves.
+
+    Args:
+        c: (6, N) coefficients of the interpolants of theta (``quintic``; may be traced, the
+            gradient of tau with respect to them is exact).
+        phi_s: static angle, rad (scalar).
+        free: (N,) bool, the layers that may cross.
+    Returns:
+        (tau, e, b): ``tau`` scalar in (0, 1] (a fraction of the step), inf when no layer leaves;
+        ``e`` (N,) one-hot float mask of the layer that leaves first; ``b`` scalar, the boundary
+        +phi_s or -phi_s it crosses, rad (``e`` and ``b`` meaningless when tau is inf).
+    """
     _, est, lo, b = crossing_candidates(c, phi_s, free)
     has = jnp.isfinite(est)
     hi = lo + 1.0 / N_SAMPLES
@@ -149,7 +207,21 @@ def first_crossing(c, phi_s, free):
 def slip_time(r0, r1, lower, upper, eligible):
     """Earliest tau where a held layer's force leaves [lower, upper] (linear in tau); 0 for
     an eligible layer whose force is already outside them at the start (by more than
-    ``SLIP_MARGIN``: a layer caught in the previous grid step, kept by the ``fresh`` rule)."""
+    ``SLIP_MARGIN``: a layer caught in the previous grid step, kept by the ``fresh`` rule).
+
+    Args:
+        r0: (N,) force per unit weight the chain asks of each layer at the start of the step
+            (``stickslip.reaction``; units of m g per grain).
+        r1: (N,) the same at the end of the trial step.
+        lower: lower trap bound -sin(phi_s + phi) (scalar, ``model.trap_bounds``).
+        upper: upper trap bound sin(phi_s - phi) (scalar).
+        eligible: (N,) bool, the held layers that may slip (held and not fresh).
+    Returns:
+        (tau, e, up): ``tau`` scalar in [0, 1] (a fraction of the step), inf when no layer slips;
+        ``e`` (N,) one-hot float mask of the first layer to slip; ``up`` bool scalar, True when
+        it leaves through ``upper`` (released forward, onto +phi_s) and False through ``lower``
+        (backward, -phi_s).
+    """
     def first(v0, v1):
         crosses = (v0 < 0) & (v1 > 0)
         t = jnp.where(crosses, v0 / jnp.where(crosses, v0 - v1, -1.0), 0.0)
@@ -164,6 +236,13 @@ def slip_time(r0, r1, lower, upper, eligible):
 # ---------------------------------------------------------------- masks
 
 def safe_positive(x):
+    """x where x > 0, else 1: a divisor that is finite and positive in every branch.
+
+    Args:
+        x: array (may be traced).
+    Returns:
+        Array of the shape and dtype of x.
+    """
     # Branches not taken under where/select still run: keep their divisions finite so that
     # neither values nor gradients pick up NaN.
     return jnp.where(x > 0, x, 1.0)
@@ -171,12 +250,25 @@ def safe_positive(x):
 
 def argmin_mask(x):
     """One-hot (float) mask of the first minimum of x. Layers are selected by masks rather
-    than by indexing: a batched index becomes a gather/scatter under vmap, slow on CPU."""
+    than by indexing: a batched index becomes a gather/scatter under vmap, slow on CPU.
+
+    Args:
+        x: (N,) values (inf allowed; if all are equal, e.g. all inf, layer 1 is chosen).
+    Returns:
+        (N,) float mask (default float dtype): 1.0 at the first minimum, 0.0 elsewhere.
+    """
     return (jnp.arange(x.shape[-1]) == jnp.argmin(x)).astype(jnp.result_type(float))
 
 
 def pick(x, e):
-    """x_n for the layer of the one-hot mask e (inf/NaN elsewhere in x are ignored)."""
+    """x_n for the layer of the one-hot mask e (inf/NaN elsewhere in x are ignored).
+
+    Args:
+        x: (N,) values.
+        e: (N,) one-hot float mask (``argmin_mask``).
+    Returns:
+        Scalar x_n (0.0 if e is all zero).
+    """
     return jnp.sum(jnp.where(e > 0, x, 0.0))
 
 
@@ -189,7 +281,10 @@ def wrong_way(phi_s, held, theta, omega, acc):
 
     Args:
         phi_s: static angle (rad).
-        held, theta, omega, acc: (N,) held mask, wrapped angles, theta', theta''.
+        held: (N,) bool, the held layers (excluded).
+        theta: (N,) wrapped angles, rad.
+        omega: (N,) theta', rad per time unit.
+        acc: (N,) theta'', rad per time unit^2.
     Returns:
         (N,) outward acceleration, -inf where the layer is not such a case.
     """
@@ -201,6 +296,16 @@ def wrong_way(phi_s, held, theta, omega, acc):
 def on_kink_cluster(phi_s, held, theta, omega, v_catch):
     """(N,) mask of the free layers resting on their trap point (to 1e-12 rad) with
     |theta'| <= v_catch: those a catch takes with it (caught one by one, such neighbours kick
-    each other back across their kinks at a single instant without end)."""
+    each other back across their kinks at a single instant without end).
+
+    Args:
+        phi_s: static angle, rad (scalar).
+        held: (N,) bool, the held layers (excluded).
+        theta: (N,) wrapped angles, rad.
+        omega: (N,) theta', rad per time unit.
+        v_catch: catch velocity, rad per time unit (scalar; may be traced).
+    Returns:
+        (N,) bool mask.
+    """
     on_kink = jnp.abs(jnp.abs(theta) - phi_s) <= 1e-12
     return ~held & on_kink & (jnp.abs(omega) <= v_catch)

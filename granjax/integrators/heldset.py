@@ -42,10 +42,11 @@ def hold_at_kink(st, e, phi_s):
 
     Args:
         st: the state (fields of the module docstring).
-        e: (N,) one-hot float mask of the layer.
+        e: (N,) one-hot float mask of the layer (free, at theta = +-phi_s, theta' = 0).
         phi_s: static angle, rad.
     Returns:
-        The state with that layer held.
+        The state with that layer at theta = -phi_s (k one less if it was at +phi_s) and marked
+        held and fresh; its velocity is left as it is (zero).
     """
     m = e > 0
     up = pick(st.theta, e) > 0
@@ -60,11 +61,12 @@ def release(st, e, to_plus, phi_s):
 
     Args:
         st: the state.
-        e: (N,) one-hot float mask of the layer.
+        e: (N,) one-hot float mask of the layer (held, at -phi_s with zero velocity).
         to_plus: scalar bool, forward.
         phi_s: static angle, rad.
     Returns:
-        The state with that layer free (velocity zero, as it was held).
+        The state with that layer free (velocity zero, as it was held; held and fresh
+        cleared) and ``n_slips`` + 1.
     """
     m = e > 0
     return eqx.tree_at(lambda x: (x.theta, x.k, x.held, x.fresh, x.n_slips), st,
@@ -86,8 +88,8 @@ def catch_cluster(st, phi_s, v_catch, catch_one, N: int, loop_kind: str):
         v_catch: catch velocity, rad per time unit.
         catch_one: ``catch_one(st, e) -> st``: the integrator's catch of the layer of one-hot
             mask ``e`` (its velocity projection, the energy it removes, then the hold).
-        N: number of layers (the loop's bound).
-        loop_kind: kind of while loop (``granjax.integrators.loops``).
+        N: number of layers (the loop's bound; Python int, static).
+        loop_kind: kind of while loop (``granjax.integrators.loops``; static str).
     Returns:
         The state with no such layer left free.
     """
@@ -119,8 +121,8 @@ def settle(st, phi_s, violation, release_fn, hold_fn, evaluate, N: int, loop_kin
             own bookkeeping).
         hold_fn: ``hold_fn(st, e) -> st`` (``hold_at_kink`` plus the integrator's own).
         evaluate: ``evaluate(st) -> st``: recompute theta'' and the forces on the held layers.
-        N: number of layers.
-        loop_kind: kind of while loop.
+        N: number of layers (the bound 2N on the pivots; Python int, static).
+        loop_kind: kind of while loop (``granjax.integrators.loops.LOOP_KINDS``; static str).
     Returns:
         The evaluated, settled state.
     """

@@ -142,13 +142,29 @@ def shifted_solve(b: jax.Array, d: jax.Array, J) -> jax.Array:
     d_n = +inf is allowed and holds layer n (x_n = 0; sigma = inf, so its row drops out of the
     recursion exactly): the result is then the constrained solve (K_FF + diag d_F)^-1 b_F on the
     free layers F, i.e. ``system.constrained_inverse(K + diag(d), held) @ b`` in O(N) (checked in
-    ``tests/test_imex.py``; not differentiable with respect to an infinite d)."""
+    ``tests/test_imex.py``; not differentiable with respect to an infinite d).
+
+    Args:
+        b: (..., N) right-hand side, layer 1 first (may be traced).
+        d: (..., N) diagonal shift >= 0 (+inf allowed), broadcast against b (may be traced).
+        J: moment of inertia of a grain, units m d^2, >= 0 (scalar; may be traced).
+    Returns:
+        (..., N) solution x of (K + diag(d)) x = b, K = ``model.chain_matrix(N, J)``.
+    """
     f = jnp.vectorize(lambda bb, dd: _shifted_solve_1d(bb, dd, J), signature="(n),(n)->(n)")
     return f(b, d)
 
 
 def shifted_solve_dense(K: jax.Array, b: jax.Array, d: jax.Array) -> jax.Array:
-    """(K + diag(d))^-1 b by ``system.spd_inverse`` of the dense matrix (O(N^3); one vector)."""
+    """(K + diag(d))^-1 b by ``system.spd_inverse`` of the dense matrix (O(N^3); one vector).
+
+    Args:
+        K: (N, N) symmetric positive definite matrix (``model.chain_matrix``).
+        b: (N,) right-hand side.
+        d: (N,) diagonal shift >= 0 (finite).
+    Returns:
+        (N,) solution x of (K + diag(d)) x = b.
+    """
     return spd_inverse(K + jnp.diag(d)) @ b
 
 
@@ -158,7 +174,16 @@ def friction_substep(sys: System, omega, tau):
 
     Lagged implicit midpoint with a backward-Euler predictor (module docstring); the returned
     dissipation tau rho sum W |p| omega_m^2 >= 0 equals T(omega_0) - T(omega_1) exactly in exact
-    arithmetic."""
+    arithmetic.
+
+    Args:
+        sys: the derived constants (``granjax.system.System``).
+        omega: (N,) theta' at the start, rad per time unit.
+        tau: length of the sub-step, time units (scalar; may be traced).
+    Returns:
+        (omega_1, dissipated): (N,) theta' at the end, rad per time unit, and the scalar energy
+        dissipated in the sub-step, >= 0, units m g d.
+    """
     Kw = model.k_matvec(omega, sys.J)
     half = 0.5 * tau * sys.rho * sys.W  # d = tau/2 rho W c
     p = shifted_solve(Kw, half * jnp.abs(omega), sys.J)
@@ -173,14 +198,38 @@ def _gravity_acc(sys: System, theta):
 
 
 def verlet_substep(sys: System, theta, omega, h):
-    """G_h: drift-kick-drift Stormer-Verlet for theta' = omega, K omega' = W g(theta, 0)."""
+    """G_h: drift-kick-drift Stormer-Verlet for theta' = omega, K omega' = W g(theta, 0).
+
+    g is ``sys.force`` without friction (Eq. (7)'s sin(theta - phi), or the averaged model's
+    constant), evaluated at the unwrapped angle: no re-indexing inside.
+
+    Args:
+        sys: the derived constants.
+        theta: (N,) angles, rad.
+        omega: (N,) theta', rad per time unit.
+        h: length of the sub-step, time units (scalar; may be traced).
+    Returns:
+        (theta, omega): (N,) angles (unwrapped, rad) and (N,) theta' (rad per time unit) at the
+        end of the sub-step.
+    """
     th = theta + 0.5 * h * omega
     om = omega + h * _gravity_acc(sys, th)
     return th + 0.5 * h * om, om
 
 
 def step(sys: System, theta, omega, dt):
-    """One step G_{dt/2} F_dt G_{dt/2} (no re-indexing): (theta, omega, dissipated)."""
+    """One step G_{dt/2} F_dt G_{dt/2} (no re-indexing): (theta, omega, dissipated).
+
+    Args:
+        sys: the derived constants.
+        theta: (N,) wrapped angles, rad.
+        omega: (N,) theta', rad per time unit.
+        dt: step, time units (scalar; may be traced).
+    Returns:
+        (theta, omega, dissipated): (N,) angles at the end, rad, not re-indexed (they may lie
+        outside [-phi_s, phi_s]); (N,) theta', rad per time unit; the scalar energy dissipated
+        by the friction sub-step, units m g d.
+    """
     theta, omega = verlet_substep(sys, theta, omega, 0.5 * dt)
     omega, diss = friction_substep(sys, omega, dt)
     theta, omega = verlet_substep(sys, theta, omega, 0.5 * dt)
@@ -189,8 +238,20 @@ def step(sys: System, theta, omega, dt):
 
 def advance(sys: System, st: PileState, n_steps: int, dt) -> PileState:
     """``n_steps`` steps of length ``dt`` (time units), re-indexing theta after each step with
-    ``naive.wrap`` (the trap handling of ``granjax.integrators.naive``), the dissipated energy accumulated in
-    ``st.dissipated``. Same signature and state fields as ``naive.advance``."""
+    ``naive.wrap`` (the trap handling of ``granjax.integrators.naive``), the dissipated energy
+    accumulated in ``st.dissipated``. Same signature and state fields as ``naive.advance``.
+
+    Every layer moves: the held mask is ignored (the wrapping methods start with nothing held).
+
+    Args:
+        sys: the derived constants.
+        st: the state (``PileState``).
+        n_steps: number of steps, a Python int or a traced integer (``lax.fori_loop`` bound).
+        dt: step, time units (scalar; may be traced).
+    Returns:
+        ``PileState`` with t, step, theta (in (-phi_s, phi_s]), omega, k, dissipated (m g d),
+        ``n_hops`` and ``n_iter`` advanced; the other fields as in ``st``.
+    """
     def one_step(theta, omega, k, dissipated):
         theta, omega, diss = step(sys, theta, omega, dt)
         theta, k = wrap(theta, k, sys.phi_s)

@@ -16,7 +16,23 @@ by a nested scan."""
 
 
 def while_loop(cond, body, init, *, max_steps=None, kind: str = "lax", **kwargs):
-    """``equinox.internal.while_loop(cond, body, init, max_steps=..., kind=...)``."""
+    """``equinox.internal.while_loop(cond, body, init, max_steps=..., kind=...)``.
+
+    Args:
+        cond: ``cond(carry) -> bool scalar``.
+        body: ``body(carry) -> carry``, of the same pytree structure, shapes and dtypes.
+        init: the initial carry (a pytree of arrays).
+        max_steps: bound on the number of iterations (Python int, static), after which the loop
+            stops whatever ``cond`` says; None (default): no bound.
+        kind: one of ``LOOP_KINDS`` (keyword only, static).
+        **kwargs: passed on to ``equinox.internal.while_loop`` (e.g. ``checkpoints``).
+    Returns:
+        The final carry.
+    Raises:
+        ValueError: for a ``kind`` not in ``LOOP_KINDS``, and for ``"bounded"`` or
+            ``"checkpointed"`` without ``max_steps`` (``"checkpointed"`` accepts ``checkpoints``
+            instead).
+    """
     return eqxi.while_loop(cond, body, init, max_steps=max_steps, kind=kind, **kwargs)
 
 
@@ -25,6 +41,18 @@ def while_if_needed(cond, body, init, max_steps: int, loop_kind: str):
 
     Most events leave nothing to settle and no neighbour to catch, and on XLA:CPU a while loop
     costs far more than this one test (measured: unguarded, the settle loop made a flowing
-    N = 50 run ~1.4x slower at 24 deg)."""
+    N = 50 run ~1.4x slower at 24 deg).
+
+    Args:
+        cond: ``cond(carry) -> bool scalar`` (may be traced: the guard is a ``lax.cond``).
+        body: ``body(carry) -> carry``, of the same pytree structure, shapes and dtypes.
+        init: the initial carry.
+        max_steps: bound on the number of iterations (Python int, static).
+        loop_kind: one of ``LOOP_KINDS`` (static).
+    Returns:
+        The final carry; ``init`` itself when ``cond(init)`` is False.
+    Raises:
+        ValueError: for a ``loop_kind`` not in ``LOOP_KINDS`` (at trace time).
+    """
     loop = lambda c: while_loop(cond, body, c, max_steps=max_steps, kind=loop_kind)
     return lax.cond(cond(init), loop, lambda c: c, init)

@@ -51,7 +51,18 @@ def rk4_stages(f, t0, y0, k1, h):
     """One step of ``RK4_TABLEAU`` for y' = f(t, y) of length h, given k1 = f(t0, y0).
 
     Returns (y1, [k1, k2, k3, k4]) (stage derivatives, not multiplied by h). The stages are
-    unrolled at trace time: no loop, nothing written into stage buffers."""
+    unrolled at trace time: no loop, nothing written into stage buffers.
+
+    Args:
+        f: ``f(t, y) -> dy/dt``, a pytree of the structure of y.
+        t0: time at the start of the step (scalar).
+        y0: state at the start of the step (a pytree of arrays).
+        k1: f(t0, y0), of the structure of y0.
+        h: length of the step (scalar; may be traced).
+    Returns:
+        (y1, ks): y1 the state at t0 + h (structure of y0) and the list of the four stage
+        derivatives k1..k4.
+    """
     a, b, c = RK4_TABLEAU.a_lower, RK4_TABLEAU.b_sol, RK4_TABLEAU.c
     ks = [k1]
     for ci, row in zip(c, a):
@@ -62,7 +73,16 @@ def rk4_stages(f, t0, y0, k1, h):
 def rk4_step(f, y0, k1, h):
     """One classical RK4 step of the autonomous y' = f(y) of length h, given k1 = f(y0)
     (carried, so the caller can reuse the end-point evaluation of the previous step).
-    Returns y1. ``y0``, ``k1`` and the output are pytrees of matching structure."""
+    Returns y1. ``y0``, ``k1`` and the output are pytrees of matching structure.
+
+    Args:
+        f: ``f(y) -> dy/dt``, a pytree of the structure of y.
+        y0: state at the start of the step (a pytree of arrays).
+        k1: f(y0).
+        h: length of the step (scalar; may be traced).
+    Returns:
+        y1, the state after the step (structure of y0).
+    """
     y1, _ = rk4_stages(lambda t, y: f(y), 0.0, y0, k1, h)
     return y1
 
@@ -82,14 +102,47 @@ class ClassicalRK4(diffrax.AbstractSolver):
     ] = ThirdOrderHermitePolynomialInterpolation.from_k
 
     def order(self, terms):
+        """Order of the method.
+
+        Args:
+            terms: the ``diffrax.ODETerm`` (unused).
+        Returns:
+            4.
+        """
         del terms
         return 4
 
     def init(self, terms, t0, t1, y0, args):
+        """Solver state at the start of a solve: none (the method keeps nothing between steps).
+
+        Args:
+            terms: the ``diffrax.ODETerm`` (unused).
+            t0: start time (unused).
+            t1: end time (unused).
+            y0: initial state (unused).
+            args: the term's ``args`` (unused).
+        Returns:
+            None.
+        """
         del terms, t0, t1, y0, args
         return None
 
     def step(self, terms, t0, t1, y0, args, solver_state, made_jump):
+        """One step from t0 to t1 (``diffrax.AbstractSolver.step``).
+
+        Args:
+            terms: the ``diffrax.ODETerm`` whose vector field ``vf(t, y, args)`` is integrated.
+            t0: start of the step.
+            t1: end of the step (h = t1 - t0; may be traced).
+            y0: state at t0 (a pytree of arrays).
+            args: passed to the vector field (for granjax: the ``System``).
+            solver_state: unused (None).
+            made_jump: unused.
+        Returns:
+            (y1, y_error, dense_info, solver_state, result): the state at t1; None (no error
+            estimate); ``dict(y0, y1, k)`` with k the stacked stage increments h k_i, for the
+            Hermite interpolation; None; ``diffrax.RESULTS.successful``.
+        """
         del solver_state, made_jump
         h = t1 - t0
         f = lambda t, y: terms.vf(t, y, args)
@@ -98,6 +151,16 @@ class ClassicalRK4(diffrax.AbstractSolver):
         return y1, None, dict(y0=y0, y1=y1, k=k), None, diffrax.RESULTS.successful
 
     def func(self, terms, t0, y0, args):
+        """The vector field at (t0, y0) (``diffrax.AbstractSolver.func``).
+
+        Args:
+            terms: the ``diffrax.ODETerm``.
+            t0: time.
+            y0: state (a pytree of arrays).
+            args: passed to the vector field.
+        Returns:
+            ``terms.vf(t0, y0, args)``, of the structure of y0.
+        """
         return terms.vf(t0, y0, args)
 
 

@@ -23,6 +23,17 @@ def dt_stability_limit(params, omega_scale: float = 1.0) -> float:
     -2 rho |theta'| lambda; RK4 is stable on the real axis up to 2.78). ``omega_scale`` is the
     largest |theta'| expected (rad per time unit); the averaged model's terminal rate is used
     when it is larger. Concrete parameters only.
+
+    Args:
+        params: a ``granjax.Params`` with concrete values (angles in radians).
+        omega_scale: largest |theta'| expected, rad per time unit (default 1.0).
+    Returns:
+        Python float, the step limit in time units (d/g)^1/2: min(2.83 / sqrt(lambda_max),
+        2.78 / (2 rho w lambda_max)) with w = max(omega_scale, averaged rate); the first alone
+        for rho = 0.
+    Raises:
+        TypeError: (``jax.errors.ConcretizationTypeError``) when a field of ``params`` is
+            traced (e.g. under ``jit`` or ``grad``).
     """
     lam = float(model.lambda_max(params.N, float(params.J)))
     rho = float(params.rho)
@@ -37,9 +48,17 @@ def dt_stability_limit(params, omega_scale: float = 1.0) -> float:
 
 
 def imex_stability_limit(params) -> float:
-    """Estimated largest stable step of ``granjax.integrators.imex`` (friction implicit): 1.2 / sqrt(lambda_max)
-    of K^-1 W, below the 1.52-1.72 / sqrt(lambda_max) measured from a flowing start at 24 deg for
-    N = 50-1000 (``python -m benchmarks.speed.implicit``; the driver's |theta'| dt <= phi_s check
-    still applies). Concrete parameters only."""
+    """Estimated largest stable step of ``granjax.integrators.imex`` (friction implicit):
+    1.2 / sqrt(lambda_max) of K^-1 W, below the 1.52-1.72 / sqrt(lambda_max) measured from a
+    flowing start at 24 deg for N = 50-1000 (``python -m benchmarks.speed.implicit``; the driver's
+    |theta'| dt <= phi_s check still applies). Concrete parameters only.
+
+    Args:
+        params: a ``granjax.Params`` with concrete values (only N and J are read).
+    Returns:
+        Python float, the step limit in time units (d/g)^1/2.
+    Raises:
+        TypeError: (``jax.errors.ConcretizationTypeError``) when ``params.J`` is traced.
+    """
     return 1.2 / math.sqrt(float(model.lambda_max(params.N, float(params.J))))
 

@@ -74,12 +74,31 @@ __all__ = ["init_state", "advance", "refresh", "settle", "iterate", "acceleratio
 # ---------------------------------------------------------------- right-hand side
 
 def acceleration(sys: System, P, theta, omega):
-    """theta'' with the held layers at rest: P W g (P zero on held rows/columns)."""
+    """theta'' with the held layers at rest: P W g (P zero on held rows/columns).
+
+    Args:
+        sys: the derived constants (``granjax.system.System``).
+        P: (N, N) constrained inverse (K_FF)^-1 on the free layers, zero on the rows and
+            columns of the held ones (``system.constrained_inverse``, ``PileState.P``).
+        theta: (N,) angles, rad (the force of the current cell, no wrapping).
+        omega: (N,) theta', rad per time unit.
+    Returns:
+        (N,) theta'', rad per time unit^2; exactly 0 on the held layers.
+    """
     return P @ (sys.W * sys.force(theta, omega))
 
 
 def reaction(sys: System, acc, held):
-    """Force per unit weight that the chain asks of each held layer: (K theta'')_n / W_n."""
+    """Force per unit weight that the chain asks of each held layer: (K theta'')_n / W_n.
+
+    Args:
+        sys: the derived constants.
+        acc: (N,) theta'' of the pile (``acceleration``), rad per time unit^2.
+        held: (N,) bool, the held layers.
+    Returns:
+        (N,) force per unit weight (units of m g per grain), to be compared with the trap
+        bounds [``sys.lower``, ``sys.upper``]; 0 on the free layers.
+    """
     # dense K @ acc: on CPU one small matvec is much cheaper than the four cumulative sums of
     # the O(N) product (XLA lowers cumsum to a slow reduce-window)
     return jnp.where(held, (sys.K @ acc) / sys.W, 0.0)
@@ -135,6 +154,17 @@ def _release(sys: System, st: PileState, e, to_plus):
 
 
 def violation(sys: System, react, held):
+    """How far each held layer's force lies outside its trap bounds [``sys.lower``, ``sys.upper``].
+
+    Args:
+        sys: the derived constants.
+        react: (N,) force per unit weight asked of each layer (``reaction``).
+        held: (N,) bool, the layers to check (callers pass the held layers eligible for release,
+            ``held & ~fresh``).
+    Returns:
+        (N,) max(react - upper, lower - react) per unit weight: > 0 outside the bounds, <= 0
+        inside; -inf on the layers not checked.
+    """
     v = jnp.maximum(react - sys.upper, sys.lower - react)
     return jnp.where(held, v, -jnp.inf)
 
@@ -188,6 +218,30 @@ def _settle(sys: System, st: PileState, loop_kind: str) -> PileState:
 
 def iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
              theta_catch, target, cap) -> PileState:
+    """One iteration of the scheme (module docstring, steps 1-4) towards the next grid time.
+
+    A trial RK4 step from ``st.t`` to (st.step + 1) dt with the held layers frozen; without a
+    crossing or a slip in it, the state at that grid time (step + 1, ``fresh`` cleared). Else
+    the state at the earliest event, read off the quintic interpolant, with the event applied
+    (re-indexing, or a catch followed by its cluster, or a slip), P updated by one rank-one
+    change and the held set settled; ``step`` then stays and the caller iterates again.
+
+    Args:
+        sys: the derived constants.
+        st: the state; ``st.acc``, ``st.react`` and ``st.P`` must belong to it (as left by
+            ``init_state``, ``refresh``, ``settle`` or a previous iteration). Held layers sit at
+            -phi_s with zero velocity.
+        dt: grid step, time units (scalar; may be traced).
+        v_catch: catch velocity, rad per time unit (scalar; may be traced).
+        loop_kind: kind of the inner while loops (static str, ``loops.LOOP_KINDS``).
+        theta_catch: catch excursion, rad (scalar; may be traced).
+        target: int32 scalar, the grid step at which the caller's loop stops; a stalled run has
+            its ``step`` set to it.
+        cap: int32 scalar, the largest ``n_iter``: an event that reaches it stops the run
+            (``stalled`` + 1).
+    Returns:
+        The ``PileState`` after the iteration (``n_iter`` + 1).
+    """
     t_target = (st.step + 1).astype(st.t.dtype) * dt
     h = t_target - st.t
     P = st.P
@@ -299,19 +353,48 @@ def iterate(sys: System, st: PileState, dt, v_catch, loop_kind: str,
 
 def settle(sys: System, st: PileState, loop_kind: str = "lax") -> PileState:
     """Recompute theta'' and the held forces and settle the held set under ``sys`` (e.g. after
-    the angle, hence the trap bounds, changed; P does not depend on the angle)."""
+    the angle, hence the trap bounds, changed; P does not depend on the angle).
+
+    Args:
+        sys: the derived constants (possibly at a new angle).
+        st: the state; ``st.P`` must match its held set. Held layers sit at -phi_s with zero
+            velocity.
+        loop_kind: kind of the settle loop (static str, ``loops.LOOP_KINDS``).
+    Returns:
+        ``PileState`` with acc, react, the held set (and P, by rank-one updates) consistent:
+        no eligible held layer's force outside its bounds by more than ``SLIP_MARGIN``.
+    """
     return _settle(sys, st, loop_kind)
 
 
 def refresh(sys: System, st: PileState, loop_kind: str = "lax") -> PileState:
-    """Recompute P from scratch (bounds the drift of the rank-one updates) and settle."""
+    """Recompute P from scratch (bounds the drift of the rank-one updates) and settle.
+
+    Args:
+        sys: the derived constants.
+        st: the state (its held layers at -phi_s with zero velocity).
+        loop_kind: kind of the settle loop (static str, ``loops.LOOP_KINDS``).
+    Returns:
+        ``PileState`` with P = ``system.constrained_inverse(sys.K, st.held)``, then settled.
+    """
     st = eqx.tree_at(lambda s: s.P, st, constrained_inverse(sys.K, st.held))
     return _settle(sys, st, loop_kind)
 
 
 def init_state(sys: System, theta, omega, held, loop_kind: str = "lax") -> PileState:
     """State at t = 0 from wrapped angles, velocities and the held mask (held layers must sit
-    at -phi_s with zero velocity); k = 0; settles the held set."""
+    at -phi_s with zero velocity); k = 0; settles the held set.
+
+    Args:
+        sys: the derived constants.
+        theta: (N,) wrapped angles in [-phi_s, phi_s], rad (its dtype is the state's).
+        omega: (N,) theta', rad per time unit (set to 0 on the held layers).
+        held: (N,) bool, layers at rest in their trap.
+        loop_kind: kind of the settle loop (static str, ``loops.LOOP_KINDS``).
+    Returns:
+        ``PileState`` at t = 0, step 0, counters 0, P, acc and react computed; the settle may
+        release held layers whose force is outside the trap bounds (e.g. above phi_s).
+    """
     dtype = theta.dtype
     N = sys.N
     zero = jnp.zeros((), dtype)
@@ -334,7 +417,24 @@ def advance(sys: System, st: PileState, n_steps: int, dt, v_catch=V_CATCH, loop_
     then it is caught (comes to rest; the energy removed counts as dissipated). A run needing
     more than ``MAX_ITER_PER_STEP`` sub-steps per grid
     step on average is stopped and flagged (``stalled`` counts it); time is never skipped
-    silently."""
+    silently.
+
+    Args:
+        sys: the derived constants.
+        st: the state (from ``init_state`` or an earlier ``advance`` with the same dt).
+        n_steps: number of grid steps, a Python int (0 returns ``st``; it bounds the loop, as
+            reverse-mode loops need) or a traced integer (``loop_kind="lax"`` only).
+        dt: grid step, time units (d/g)^1/2 (scalar; may be traced).
+        v_catch: catch velocity, rad per time unit (may be traced).
+        loop_kind: kind of the while loops (static str, ``loops.LOOP_KINDS``).
+        theta_catch: catch excursion, rad (keyword only; may be traced).
+    Returns:
+        ``PileState`` at grid step ``st.step + n_steps`` (t = step dt); for a stalled run,
+        ``step`` is that target, t where it stalled and ``stalled`` > 0.
+    Raises:
+        ValueError: for a traced ``n_steps`` with ``loop_kind`` ``"checkpointed"`` or
+            ``"bounded"`` (equinox's loop then has no ``max_steps``).
+    """
     if isinstance(n_steps, int) and n_steps == 0:
         return st
     target = st.step + n_steps
