@@ -28,7 +28,7 @@ import numpy as np
 
 from .provenance import provenance
 
-__all__ = ["CheckpointError", "save", "load", "tree_arrays", "tree_from_arrays"]
+__all__ = ["CheckpointError", "save", "load", "read", "check_file", "corrupted", "tree_arrays", "tree_from_arrays"]
 
 # Packages whose versions fix the arithmetic: a checkpoint written under other versions is
 # refused (resuming could not promise the numbers of an uninterrupted run).
@@ -41,6 +41,75 @@ class CheckpointError(ValueError):
 
 def _canonical(obj) -> str:
     return json.dumps(obj, sort_keys=True, default=str)
+
+
+ZIP_MAGIC = b"PK\x03\x04"
+"""How an ``.npz`` file (a zip archive) starts."""
+
+
+def corrupted(path, why: str) -> str:
+    """The one-line refusal of an unreadable checkpoint (``why``: what is wrong with it)."""
+    return (f"the checkpoint {path} is corrupted or not a granjax checkpoint ({why}); delete it "
+            f"or choose another --resume folder (it was left untouched)")
+
+
+def check_file(path) -> None:
+    """A quick look at the checkpoint file ``path`` before a run starts (the CLI's path
+    checks): a readable file that starts as an ``.npz`` archive, whose zip directory is intact
+    (a truncated file has none) and that holds a ``settings`` entry. ``CheckpointError``
+    otherwise; the members' contents (and their CRCs) are checked by ``load``."""
+    path = Path(path)
+    _head(path)
+    try:
+        with zipfile.ZipFile(path) as z:
+            names = z.namelist()
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as e:
+        raise CheckpointError(corrupted(path, "a truncated or damaged archive")) from e
+    if "settings.npy" not in names:
+        raise CheckpointError(corrupted(path, "it has no granjax settings"))
+
+
+def _head(path: Path) -> None:
+    try:
+        if path.is_dir():
+            raise CheckpointError(corrupted(path, "it is a folder"))
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except OSError as e:
+        raise CheckpointError(corrupted(path, f"it cannot be read: {e.strerror or e}")) from e
+    if head != ZIP_MAGIC:
+        why = "the file is empty" if not head else "it is not an .npz archive"
+        raise CheckpointError(corrupted(path, why))
+
+
+def read(path) -> tuple[dict, dict, dict | None]:
+    """(arrays, settings, provenance) of the checkpoint file ``path``, every member read (so
+    CRC-checked); ``CheckpointError`` in granjax's words when it is not one (not a zip
+    archive, truncated, a bad CRC, no settings, a pickled member). Nothing is written."""
+    path = Path(path)
+    _head(path)
+    try:
+        with np.load(path, allow_pickle=False) as f:
+            data = {k: f[k] for k in f.files}  # reads every member: CRC-checked
+    except zipfile.BadZipFile as e:
+        why = "" if "not a zip file" in str(e) else f": {e}"
+        raise CheckpointError(corrupted(path, f"a truncated or damaged archive{why}")) from e
+    except ValueError as e:  # numpy: a pickled member (never unpickled), or a malformed one
+        why = "a member holds Python objects" if "pickle" in str(e) else "a malformed member"
+        raise CheckpointError(corrupted(path, why)) from e
+    except (OSError, EOFError, KeyError, zipfile.LargeZipFile) as e:
+        raise CheckpointError(corrupted(path, f"a truncated or damaged archive: "
+                                              f"{type(e).__name__}")) from e
+    if "settings" not in data:
+        raise CheckpointError(corrupted(path, "it has no granjax settings"))
+    try:
+        saved = json.loads(str(data.pop("settings")))
+        prov = json.loads(str(data.pop("provenance"))) if "provenance" in data else None
+    except (ValueError, TypeError) as e:
+        raise CheckpointError(corrupted(path, "its settings are not readable")) from e
+    if not isinstance(saved, dict) or not (prov is None or isinstance(prov, dict)):
+        raise CheckpointError(corrupted(path, "its settings are not readable"))
+    return data, saved, prov
 
 
 
@@ -86,18 +155,10 @@ def load(path, settings: dict, required: tuple[str, ...] = ()) -> dict:
     written by other versions of ``ARITHMETIC_PACKAGES``; warns when only the git revision
     differs. Nothing is written."""
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as f:
-            data = {k: f[k] for k in f.files}  # reads every member: CRC-checked
-        saved = json.loads(str(data.pop("settings")))
-        prov = json.loads(str(data.pop("provenance"))) if "provenance" in data else None
-    except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as e:
-        raise CheckpointError(f"checkpoint {path} is corrupted or not a granjax checkpoint "
-                              f"({type(e).__name__}: {e}); remove it (nothing was overwritten)") from e
+    data, saved, prov = read(path)
     missing = [k for k in required if k not in data]
     if missing:
-        raise CheckpointError(f"checkpoint {path} is corrupted or incomplete (missing "
-                              f"{', '.join(missing)}); remove it (nothing was overwritten)")
+        raise CheckpointError(corrupted(path, f"it lacks {', '.join(missing)}"))
     diffs = _diff(saved, json.loads(_canonical(settings)))
     if diffs:
         raise CheckpointError(f"checkpoint {path} was written with other settings "

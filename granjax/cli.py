@@ -11,7 +11,17 @@ Flags and JSON keys are a contract: scripts rely on their exact names.
   ``{"results": [...], "wall_s", "compile_s", common parameters}`` for ``sweep``); NaN and
   infinities are written as ``null``. Warnings and progress bars go to stderr.
 * Exit codes: 0 success, 1 the simulation failed (``SimulationError``: blow-up, stall),
-  2 bad input (one line on stderr naming the parameter), 130 interrupted.
+  2 bad input (one line on stderr naming the parameter or flag: a bad value or flag, an output
+  or ``--resume`` path that cannot be written, a run that cannot fit in memory
+  (``granjax.resources``), a refused checkpoint), 74 the results could not be written (they
+  are kept in a ``granjax-results-<time>.json`` fallback file, named on stderr), 130
+  interrupted (stderr says how to continue). Every failure mode, its code and message:
+  ``docs/cli.md``.
+* Before anything runs: the values are validated, every output and ``--resume`` path is
+  checked (created if missing, probed for writing), the memory the run needs is estimated
+  against the memory available (``granjax.resources.check_fits``) and a ``--devices`` count
+  is checked against the machine (``granjax.sharding.max_cpu_devices``).
+* ``argparse`` without abbreviations: ``--phi`` is never taken for ``--phi-range``.
 
 The heavy imports (JAX, the simulator) happen only when a command runs, so ``--help`` and
 ``--version`` are fast.
@@ -21,10 +31,13 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import difflib
 import json
 import math
 import os
 import sys
+import tempfile
+import time
 import warnings
 from pathlib import Path
 from typing import Sequence, get_args
@@ -32,7 +45,7 @@ from typing import Sequence, get_args
 import jax
 import numpy as np
 
-from . import drivers, full, sharding
+from . import checkpoint, drivers, full, resources, sharding
 from . import reproduce as R
 from . import sensitivity as G
 from .drivers import SimulationError, enable_x64
@@ -54,16 +67,44 @@ _FLAGS = {
 }
 
 
+EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_WRITE, EXIT_INTERRUPTED = 0, 1, 2, 74, 130
+"""The exit codes (``docs/cli.md``): 74 is sysexits' EX_IOERR."""
+
+
 class CLIError(Exception):
     """Bad input found by the CLI itself (exit code 2)."""
 
 
+class OutputError(Exception):
+    """The results could not be written where asked (exit code 74); the message says where
+    they were kept instead."""
+
+
 class _Parser(argparse.ArgumentParser):
-    """argparse with one-line errors: ``granjax: error: <message>`` and exit code 2."""
+    """argparse with one-line errors: ``granjax: error: <message>`` and exit code 2; no
+    abbreviated flags (``allow_abbrev=False``, sub-parsers too: they are built by this class);
+    an unknown flag gets the closest known ones as a hint."""
+
+    def __init__(self, *args, **kwargs):
+        kwargs["allow_abbrev"] = False
+        super().__init__(*args, **kwargs)
+
+    def _hint(self, message: str) -> str:
+        if not message.startswith("unrecognized arguments:"):
+            return ""
+        known = [o for a in self._actions for o in a.option_strings if o.startswith("--")]
+        for word in message.split(":", 1)[1].split():
+            flag = word.split("=", 1)[0]
+            if flag.startswith("--"):
+                close = [k for k in known if k.startswith(flag)] or \
+                    difflib.get_close_matches(flag, known, n=2, cutoff=0.6)
+                if close:
+                    return f"; did you mean {' or '.join(close[:2])}?"
+        return ""
 
     def error(self, message):  # noqa: D102
         message = " ".join(str(message).split())
-        self.exit(2, f"{PROG}: error: {message} (see '{self.prog} --help')\n")
+        self.exit(2, f"{PROG}: error: {message}{self._hint(message)} (see '{self.prog} --help')\n")
 
 
 # ------------------------------------------------------------------------ version
@@ -185,7 +226,10 @@ def build_parser() -> argparse.ArgumentParser:
         description="Simulate the layered granular pile of Andreotti & Douady "
                     "(Phys. Rev. E 63, 031305, 2001). Angles in degrees, times in (d/g)^1/2, "
                     "velocities in (g d)^1/2.",
-        epilog="Exit codes: 0 ok, 1 simulation failed (blow-up, stall), 2 bad input.")
+        epilog="Exit codes: 0 ok, 1 simulation failed (blow-up, stall), 2 bad input (a value, "
+               "flag or path, a run too large for this machine, a refused checkpoint), 74 the "
+               "results could not be written (kept in a fallback file), 130 interrupted. "
+               "All of them: docs/cli.md.")
     parser.add_argument("--version", action="version", version=_version_line())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
 
@@ -193,6 +237,10 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Simulate one parameter set and print the mean velocity "
                                     "profile and the flow measures (Eq. (8)).")
     _add_common(ps, with_phi=True)
+    ps.add_argument("--resume", default=None, metavar="DIR",
+                    help="checkpoint to DIR/batch.npz after every 10 chunks and continue from it "
+                         "when present (same numbers as an uninterrupted run; a checkpoint of "
+                         "other settings is refused)")
     ps.set_defaults(handler=_cmd_simulate)
 
     pw = sub.add_parser("sweep", help="simulate a range of incline angles as one compiled batch",
@@ -253,6 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="write the picture here instead of DIR/FIG/FIG.png (one path only)")
     pp.set_defaults(handler=_cmd_plot)
     _add_grad(sub)
+    parser.commands = dict(sub.choices)  # name -> sub-parser (its flags for an error's hint)
     return parser
 
 
@@ -347,6 +396,144 @@ def _with_flag(msg: str, command: str | None = None) -> str:
     return f"{msg} ({flag})" if flag else msg
 
 
+
+
+# ------------------------------------------------------------------------ paths and output
+
+def _problem(e: OSError) -> str:
+    return e.strerror or type(e).__name__
+
+
+def _make_folders(p: Path, created: list) -> None:
+    """Create the missing folders of ``p`` (outermost first), appending each to ``created``."""
+    missing = []
+    q = p
+    while not os.path.lexists(q) and q != q.parent:
+        missing.append(q)
+        q = q.parent
+    if not q.is_dir():
+        raise NotADirectoryError(20, f"{q} is a file, not a folder")
+    for m in reversed(missing):
+        m.mkdir()
+        created.append(m)
+
+
+def check_folder(name: str, flag: str, path, keep: bool = False) -> Path:
+    """A folder granjax will write into (``--out DIR``, ``--resume DIR``): a folder already, or
+    creatable; a file can be written in it (probed with a temporary file, removed). Folders it
+    had to create are removed again unless ``keep``. ``CLIError`` (one line naming ``flag``)
+    otherwise."""
+    p = Path(path)
+    tag = f"{name} = {str(path)!r}"
+    if os.path.lexists(p) and not p.is_dir():
+        raise CLIError(f"{tag} is a file, not a folder ({flag} DIR takes a folder)")
+    created: list = []
+    try:
+        _make_folders(p, created)
+        fd, probe = tempfile.mkstemp(dir=p, prefix=".granjax-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except NotADirectoryError as e:
+        raise CLIError(f"{tag} cannot be a folder: {e.strerror} ({flag} DIR)") from None
+    except OSError as e:
+        what = "cannot be created" if created or not p.exists() else "is not writable"
+        raise CLIError(f"{tag} {what} ({_problem(e)}) ({flag} DIR)") from None
+    finally:
+        if not keep:
+            for m in reversed(created):
+                with contextlib.suppress(OSError):
+                    m.rmdir()
+    return p
+
+
+def check_file(name: str, flag: str, path) -> Path:
+    """A file granjax will write (``plot --output PNG``): not a folder; its folder exists or is
+    created; it can be opened for writing (an existing file is not changed). ``CLIError``
+    (one line naming ``flag``) otherwise."""
+    p = Path(path)
+    tag = f"{name} = {str(path)!r}"
+    if p.is_dir():
+        raise CLIError(f"{tag} is a folder, not a file ({flag} takes a file name)")
+    try:
+        _make_folders(p.parent, [])
+        if p.exists():
+            with open(p, "ab"):
+                pass
+        else:
+            with open(p, "xb"):
+                pass
+            p.unlink()
+    except NotADirectoryError as e:
+        raise CLIError(f"{tag} cannot be written: {e.strerror} ({flag})") from None
+    except OSError as e:
+        raise CLIError(f"{tag} cannot be written ({_problem(e)}) ({flag})") from None
+    return p
+
+
+def check_resume(path) -> None:
+    """``--resume DIR``: a writable folder (or one that can be created: the first checkpoint
+    creates it) whose ``batch.npz``, when there, is a file (its contents are checked when it
+    is read, before anything runs)."""
+    if path is None:
+        return
+    p = check_folder("resume", "--resume", path)
+    ck = p / drivers.CHECKPOINT_FILE
+    if ck.is_dir():
+        raise CLIError(f"resume = {str(path)!r} holds a folder {drivers.CHECKPOINT_FILE} where "
+                       f"the checkpoint file goes; choose another --resume folder (--resume DIR)")
+    if ck.exists():
+        checkpoint.check_file(ck)  # a corrupted one is refused before anything is compiled
+
+
+def keep_results(obj) -> Path | None:
+    """Write ``obj`` as JSON to ``granjax-results-<time>.json`` in the current folder, else in
+    the temporary folder; the path, or ``None`` when neither can be written."""
+    name = f"granjax-results-{time.strftime('%Y%m%d-%H%M%S')}-{os.getpid()}.json"
+    text = json.dumps(jsonable(obj), allow_nan=False) + "\n"
+    for folder in (Path.cwd(), Path(tempfile.gettempdir())):
+        path = folder / name
+        try:
+            with open(path, "x") as f:
+                f.write(text)
+            return path
+        except OSError:
+            with contextlib.suppress(OSError):
+                path.unlink()
+    return None
+
+
+def _silence_stdout(out) -> None:
+    """After a failed write to stdout: point its descriptor at /dev/null so that the flush at
+    exit does not fail a second time."""
+    with contextlib.suppress(Exception):
+        if out is sys.stdout or out is sys.__stdout__:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, out.fileno())
+
+
+def emit(obj, out, as_json: bool, table=None) -> None:
+    """Write the results ``obj`` (a JSON-able dict) to ``out``: one JSON object, or
+    ``table(jsonable(obj), out)``; flushed. When that fails (a full disk, /dev/full, a closed
+    stream, but not a broken pipe) the results are kept in a fallback file and ``OutputError``
+    says where."""
+    try:
+        if as_json or table is None:
+            _dump(obj, out)
+        else:
+            table(jsonable(obj), out)
+            out.flush()
+    except BrokenPipeError:
+        raise
+    except (OSError, ValueError) as e:  # ValueError: I/O on a closed file
+        _silence_stdout(out)
+        where = getattr(out, "name", "the output")
+        kept = keep_results(obj)
+        why = _problem(e) if isinstance(e, OSError) else str(e)
+        if kept is None:
+            raise OutputError(f"could not write the results to {where} ({why}), nor keep them "
+                              f"in a file in {Path.cwd()} or {tempfile.gettempdir()}") from None
+        raise OutputError(f"could not write the results to {where} ({why}); they are kept in "
+                          f"{kept}") from None
 
 
 def _provenance() -> dict:
@@ -472,19 +659,19 @@ def _one_line_warnings(err):
 def _cmd_simulate(args, out) -> None:
 
     params, run = _build(args)
+    if args.model == "full" and args.method != "stickslip":
+        raise CLIError(f"method = {args.method!r}: the full model has one integrator "
+                       "(--method stickslip) (--method)")
+    check_resume(args.resume)
     with _precision(args.float32):
         if args.model == "full":
-            if args.method != "stickslip":
-                raise CLIError(f"method = {args.method!r}: the full model has one integrator "
-                               "(--method stickslip) (--method)")
-            res = full.simulate_full(params, run, progress=args.progress)
+            resources.check_fits(params, full.full_run(run), run.replicas)
+            res = full.simulate_full(params, run, progress=args.progress,
+                                     checkpoint=args.resume)
         else:
-            res = drivers.simulate(params, run, progress=args.progress)
-    j = res.to_json()
-    if args.json:
-        _dump(j | _provenance(), out)
-    else:
-        _table_simulate(jsonable(j), out)
+            resources.check_fits(params, run, run.replicas)
+            res = drivers.simulate(params, run, progress=args.progress, checkpoint=args.resume)
+    emit(res.to_json() | _provenance(), out, args.json, _table_simulate)
 
 
 def _cmd_sweep(args, out) -> None:
@@ -498,10 +685,12 @@ def _cmd_sweep(args, out) -> None:
         sharding.request_devices(args.devices)
         used = len(sharding.device_list(args.devices) or [None])
     except ValueError as e:
-        raise CLIError(f"{e} (--devices)") from None
+        raise CLIError(f"{' '.join(str(e).split())} (--devices)") from None
+    check_resume(args.resume)
     with _precision(args.float32):
+        resources.check_fits(params, run, len(phis) * run.replicas, devices=args.devices)
         results, wall, comp = drivers.sweep(params, phis, run, progress=args.progress,
-                                      devices=args.devices, checkpoint=args.resume)
+                                            devices=args.devices, checkpoint=args.resume)
     if not sharding.is_main_process():  # several hosts: process 0 reports
         return
     res = [r.to_json() for r in results]
@@ -509,10 +698,7 @@ def _cmd_sweep(args, out) -> None:
               if k in ("N", "phi_s", "rho", "J") or k in results[0].run}
     obj = {"results": res, "phis": [r["phi"] for r in res], "wall_s": wall, "compile_s": comp,
            "devices_used": used, **common, **_provenance()}
-    if args.json:
-        _dump(obj, out)
-    else:
-        _table_sweep(jsonable(obj), out)
+    emit(obj, out, args.json, _table_sweep)
 
 
 def _cmd_reproduce(args, out) -> None:
@@ -527,31 +713,33 @@ def _cmd_reproduce(args, out) -> None:
         (f" --seed {args.seed}" if args.seed else "") + f" --out {args.out}"
     if args.refit:
         if not Path(args.out).is_dir():
-            raise CLIError(f"out = {args.out!r} is not a directory of reproduced figures")
-        for png in R.refit(args.out):
-            out.write(f"{png}\n")
+            raise CLIError(f"out = {args.out!r} is not a directory of reproduced figures (--out DIR)")
+        check_folder("out", "--out", args.out)
+        pngs = [str(p) for p in R.refit(args.out)]
+        emit({"refitted": pngs}, out, False, lambda o, f: f.write("".join(f"{p}\n" for p in pngs)))
         return
     if args.estimate:
         cfg = R.config(args.quick, dt=args.dt, seed=args.seed)
         rows = R.estimate(cfg, figs)
         total = sum(r["estimate_s"] for r in rows) + R.COMPILE_S * len(rows)
-        if args.json:
-            _dump({"mode": cfg["mode"], "stages": rows, "estimate_s": total}, out)
-        else:
+
+        def table(obj, f):
             for r in rows:
-                out.write(f"{r['stage']:<14} {r['pile_time_units']:>12.0f} pile time units  "
-                          f"~{r['estimate_s']:>9.0f} s   {r['description']}\n")
-            out.write(f"total ~{total:.0f} s ({total / 3600:.2f} h) in {cfg['mode']} mode, "
-                      f"from the cost table in granjax.reproduce (2-core box)\n")
+                f.write(f"{r['stage']:<14} {r['pile_time_units']:>12.0f} pile time units  "
+                        f"~{r['estimate_s']:>9.0f} s   {r['description']}\n")
+            f.write(f"total ~{total:.0f} s ({total / 3600:.2f} h) in {cfg['mode']} mode, "
+                    f"from the cost table in granjax.reproduce (2-core box)\n")
+        emit({"mode": cfg["mode"], "stages": rows, "estimate_s": total}, out, args.json, table)
         return
+    check_folder("out", "--out", args.out)
     with _precision(False):
         summary = R.run(args.out, quick=args.quick, only=figs, dt=args.dt, seed=args.seed,
                         progress=args.progress, resume=args.resume, cmd=cmd)
-    if args.json:
-        _dump(summary, out)
-    else:
-        out.write(f"wrote {len(summary['figures'])} figures under {args.out} in "
-                  f"{summary['wall_s']:.1f} s; comparison: {Path(args.out) / 'comparison.md'}\n")
+
+    def table(obj, out):
+        out.write(f"wrote {len(obj['figures'])} figures under {args.out} in "
+                  f"{obj['wall_s']:.1f} s; comparison: {Path(args.out) / 'comparison.md'}\n")
+    emit(summary, out, args.json, table)
 
 
 def _cmd_plot(args, out) -> None:
@@ -559,8 +747,14 @@ def _cmd_plot(args, out) -> None:
     if args.output and len(args.paths) > 1:
         raise CLIError("output = one PNG path, but several figures were given (--output)")
     for p in args.paths:
-        png = R.redraw(p, args.output)
-        out.write(f"{png}\n")
+        if not Path(p).exists():
+            raise CLIError(f"DIR/FIG = {p!r} does not exist (a figure folder written by "
+                           f"granjax reproduce)")
+    if args.output:
+        check_file("output", "--output", args.output)
+    for p in args.paths:
+        png = str(R.redraw(p, args.output))
+        emit({"png": png}, out, False, lambda o, f: f.write(f"{o['png']}\n"))
 
 
 _GRAD_FLAGS = {"observable": "--observable", "wrt": "--wrt", "method": "--method",
@@ -582,6 +776,8 @@ def _cmd_grad(args, out) -> None:
                       omega0=args.omega0, v_catch=args.v_catch, theta_catch=args.theta_catch,
                       method=args.integrator, start=args.start)
         with _precision(False):
+            n_wrt = len(args.wrt.split(",")) if isinstance(args.wrt, str) else 4
+            resources.check_fits(params, run, run.replicas * (1 + n_wrt))
             res = G.gradient(params, run, args.observable, args.wrt, method=args.method,
                              mode=args.mode)
     except NotImplementedError as e:  # method 'fd'/'windowed' without granjax.sensitivity.shadowing
@@ -597,7 +793,7 @@ def _cmd_grad(args, out) -> None:
     obj.update({k: v for k, v in res.items() if k not in obj})
     obj.update(echo)
     if args.json:
-        _dump(obj | _provenance(), out)
+        emit(obj | _provenance(), out, True)
         return
     lines = [f"pile: N = {args.N}, phi = {args.phi:g} deg, phi_s = {args.phi_s:g} deg, "
              f"rho = {args.rho:g}, J = {args.J:g}",
@@ -612,7 +808,7 @@ def _cmd_grad(args, out) -> None:
                      f"[{res['units'][w]}]")
     if res.get("warning"):
         lines += ["", f"warning: {res['warning']}"]
-    out.write("\n".join(lines) + "\n")
+    emit(obj | _provenance(), out, False, lambda _, o: o.write("\n".join(lines) + "\n"))
 
 
 # ------------------------------------------------------------------------ entry point
@@ -621,7 +817,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run the CLI with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
     parser = build_parser()
     try:
-        args = parser.parse_args(argv)
+        args, extra = parser.parse_known_args(argv)
+        if extra:  # reported by the command's parser: its flags give the "did you mean" hint
+            parser.commands[args.command].error(f"unrecognized arguments: {' '.join(extra)}")
     except SystemExit as e:  # --help, --version, argparse errors (already printed)
         return e.code if isinstance(e.code, int) else (0 if e.code is None else 2)
 
@@ -631,24 +829,53 @@ def main(argv: Sequence[str] | None = None) -> int:
             args.handler(args, out)
     except CLIError as e:
         err.write(f"{PROG}: error: {' '.join(str(e).split())}\n")
-        return 2
-    except ValueError as e:  # validation of Params / RunSpec / sweep, stability limit
+        return EXIT_USAGE
+    except ValueError as e:  # validation of Params / RunSpec / sweep, stability limit, memory
         err.write(f"{PROG}: error: {_with_flag(e, args.command)}\n")
-        return 2
+        return EXIT_USAGE
     except SimulationError as e:
-        bar = args.progress or (args.progress is None and err.isatty())
-        nl = "\n" if bar else ""  # the progress bar is left open on a failure
-        err.write(f"{nl}{PROG}: simulation failed: {' '.join(str(e).split())}\n")
-        return 1
+        err.write(f"{_bar_newline(args, err)}{PROG}: simulation failed: "
+                  f"{' '.join(str(e).split())}\n")
+        return EXIT_FAILED
     except KeyboardInterrupt:
-        err.write(f"\n{PROG}: interrupted\n")
-        return 130
+        err.write(f"\n{PROG}: interrupted{resume_hint(args)}\n")
+        return EXIT_INTERRUPTED
     except BrokenPipeError:  # e.g. `granjax ... | head`: quiet, like other Unix tools
         with contextlib.suppress(Exception):
             devnull = os.open(os.devnull, os.O_WRONLY)
             os.dup2(devnull, sys.stdout.fileno())
-        return 1
-    return 0
+        return EXIT_FAILED
+    except OutputError as e:
+        err.write(f"{_bar_newline(args, err)}{PROG}: error: {' '.join(str(e).split())}\n")
+        return EXIT_WRITE
+    except OSError as e:  # a file granjax writes during a run (a full disk, a removed folder)
+        where = f": {e.filename}" if e.filename else ""
+        err.write(f"{_bar_newline(args, err)}{PROG}: error: could not write or read a file"
+                  f"{where} ({_problem(e)})\n")
+        return EXIT_WRITE
+    return EXIT_OK
+
+
+def _bar_newline(args, err) -> str:
+    """A newline when a progress bar may have been left open on stderr."""
+    progress = getattr(args, "progress", None)
+    return "\n" if (progress or (progress is None and err.isatty())) else ""
+
+
+def resume_hint(args) -> str:
+    """What the interrupt message adds: how to continue (``--resume DIR`` given, or the
+    checkpoints of ``reproduce --out DIR``) or how to make the run resumable."""
+    cmd = getattr(args, "command", None)
+    if cmd in ("simulate", "sweep"):
+        if args.resume:
+            return f"; rerun the same command with --resume {args.resume} to continue"
+        return "; add --resume DIR to make a run resumable"
+    if cmd == "reproduce" and args.out and not (args.estimate or args.refit):
+        state = Path(args.out) / ".state"
+        if args.resume:
+            return f"; rerun the same command (with --resume) to continue from {state}"
+        return f"; rerun the same command with --resume to continue from {state}"
+    return ""
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -31,16 +31,16 @@ import numpy as np
 from jax import lax
 
 from . import checkpoint as _ckpt
-from . import model, sharding
+from . import model, resources, sharding
 from .integrators import AbstractIntegrator, events
 from .observables import summarize
-from .params import Params, RunSpec, validate_finite
-from .progress import Progress
+from .params import Params, RunSpec, check_real, check_type, validate_finite
+from .progress import Compiling, Progress
 from .results import Result, SweepResult
 from .system import PileState, System
 
 __all__ = ["SimulationError", "Result", "SweepResult", "initial_state", "run_pile", "simulate", "sweep",
-           "enable_x64"]
+           "enable_x64", "check_inputs", "check_window"]
 
 
 class SimulationError(RuntimeError):
@@ -178,6 +178,7 @@ def run_pile(params: Params, key, run: RunSpec, loop_kind: str | None = None) ->
         ``energy_end``, ``dissipated`` (m g d), ``max_energy_rise``, ``bad``, ``stalled``, the
         counters, and the end state ``theta``, ``omega``, ``held``.
     """
+    check_args(params, run)
     sys = system_of(params, run)
     c = start(sys, key, run, loop_kind)
     e0 = c.e_prev
@@ -282,11 +283,56 @@ def marks_batch(params: Params, carry: Carry):
                     in_axes=(batch_axes(params), 0))(params, carry)
 
 
-def check_inputs(params: Params, run: RunSpec):
+def check_args(params, run) -> None:
+    """``TypeError`` (one line naming the argument) unless ``params`` is a ``Params`` and
+    ``run`` a ``RunSpec``."""
+    check_type("params", params, Params,
+               "a granjax.Params (e.g. granjax.Params.from_degrees(N=20, phi=24.0))")
+    check_type("run", run, RunSpec, "a granjax.RunSpec (e.g. granjax.RunSpec(t_average=100.0))")
+
+
+def check_window(run: RunSpec) -> None:
+    """Refuse an averaging window that holds no step, and say when ``run.batches`` is more than
+    the window's steps (the batches are then one step each: ``batch_lengths``).
+
+    Raises:
+        ValueError: ``t_average`` rounds to zero steps (t_average = 0 included: a run with no
+            window would report the statistics of a pile at rest, not "no data").
+    Warns:
+        UserWarning: ``batches`` larger than the steps of the window, naming both numbers.
+    """
+    n = run.n_steps(run.t_average)
+    if n == 0:
+        raise ValueError(f"t_average = {run.t_average:g} holds no averaging window (no step of "
+                         f"dt = {run.dt:g}): there would be no data to average; give t_average "
+                         f">= dt = {run.dt:g}")
+    if run.batches > n:
+        warnings.warn(f"batches = {run.batches} is more than the {n} steps of the averaging "
+                      f"window (t_average = {run.t_average:g}, dt = {run.dt:g}): using {n} "
+                      f"batches of one step each", stacklevel=4)
+
+
+def check_inputs(params: Params, run: RunSpec, *, n_runs: int | None = None, devices=None):
+    """What ``simulate`` and ``sweep`` check before compiling anything: the types
+    (``TypeError``), float32 (a warning), that the batch fits in memory
+    (``granjax.resources.check_fits``; ``n_runs``: the runs of the batch, default every
+    parameter set times ``run.replicas``; ``devices`` as ``run_batch``'s), then dt against
+    every parameter set's stability limit.
+
+    Raises:
+        TypeError: ``params`` or ``run`` of the wrong type. ValueError: dt above the
+        stability limit; ``resources.ResourceError`` (a ``ValueError``): the batch does not
+        fit (one line saying what would).
+    """
+    check_args(params, run)
     if jnp.result_type(float) != jnp.float64:
         warnings.warn("granjax is running in float32 (JAX's default). float64 is the reference "
                       "precision: call granjax.enable_x64() before creating arrays.", stacklevel=3)
     leaves = [np.asarray(getattr(params, n), dtype=float) for n in ("phi", "phi_s", "rho", "J")]
+    if n_runs is None:
+        n_runs = max(int(np.size(x)) for x in leaves) * run.replicas
+    # memory first: the stability estimate itself builds N x N matrices (model.lambda_max)
+    resources.check_fits(params, run, n_runs, devices)
     for phi, phi_s, rho, J in zip(*[np.atleast_1d(x).ravel() for x in np.broadcast_arrays(*leaves)]):
         run.check_stable(Params(N=params.N, phi=phi, phi_s=phi_s, rho=rho, J=J))
 
@@ -333,7 +379,13 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     piece of 10 chunks (atomically, ``granjax.checkpoint``) with the settings, package versions
     and git revision; when that file exists the run continues from it, to the numbers of an
     uninterrupted run (on any device count). A file written for other settings, or corrupted,
-    raises ``CheckpointError`` before anything runs and is left untouched."""
+    raises ``CheckpointError`` before anything runs and is left untouched.
+
+    The window is checked first (``check_window``; the dt and memory checks of
+    ``check_inputs`` are the callers'). While the batch compiles, ``progress`` (default: stderr
+    a terminal) shows a "compiling..." notice on stderr (``granjax.progress.Compiling``)."""
+    check_args(params, run)
+    check_window(run)
     A = int(np.size(np.asarray(params.phi)))
     R = run.replicas
     n = A * R
@@ -341,11 +393,16 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     n_pad = sharding.padded_size(n, mesh)
     flat = batch_params(params, A, R)
     base = jax.random.PRNGKey(run.seed)
-    keys = jnp.stack([jax.random.fold_in(base, r) for r in range(R)] * A)
+    # replica r's key is fold_in(seed, r), the same for every parameter set (one vectorised call:
+    # a Python loop over the replicas took minutes for 10^4 of them)
+    keys = jnp.tile(jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.arange(R, dtype=jnp.uint32)),
+                    (A, 1))
     n_tr = run.n_steps(run.t_transient)
     lengths = batch_lengths(run)
     total = n_tr + sum(lengths)
-    show = progress if progress is not None else (_sys.stderr.isatty() and total * A * R > 2e5)
+    tty = _sys.stderr.isatty()
+    show = progress if progress is not None else (tty and total * A * R > 2e5)
+    notice = progress if progress is not None else tty  # the compile notice: any size
     static, dyn = split_run(run)
     ck = None if checkpoint is None else Path(checkpoint) / CHECKPOINT_FILE
     settings = batch_settings(params, run, A, R, n_tr, lengths)
@@ -364,10 +421,11 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
 
     # Compile once (n_steps is a traced argument): time it on a zero-length advance.
     t0 = time.perf_counter()
-    carry = sharding.over_devices(lambda p, k, d: start_batch(p, k, static, d), mesh, flat,
-                                  keys, dyn)
-    carry = advance_all(carry, 0)
-    marks_of(carry)
+    with Compiling(label, notice):
+        carry = sharding.over_devices(lambda p, k, d: start_batch(p, k, static, d), mesh, flat,
+                                      keys, dyn)
+        carry = advance_all(carry, 0)
+        marks_of(carry)
     compile_s = time.perf_counter() - t0
     marks, k0, done = [], None, 0
     if saved is None:
@@ -459,6 +517,12 @@ def run_echo(run: RunSpec) -> dict:
                 omega0=run.omega0, batches=len(batch_lengths(run)), batching=run.batch_layout)
 
 
+def result_run_echo(run: RunSpec) -> dict:
+    """``run_echo`` plus the precision the run used (``dtype``: ``"float64"`` or
+    ``"float32"``): what a ``Result`` records as its ``run``."""
+    return run_echo(run) | dict(dtype=str(np.dtype(default_dtype())))
+
+
 def stats_of(raw_a: dict, run: RunSpec) -> dict:
     durations = np.array(batch_lengths(run), float) * run.dt
     return summarize(raw_a["marks"], durations)
@@ -471,7 +535,9 @@ def simulate(params: Params, run: RunSpec | None = None, *, progress: bool | Non
     Args:
         params: one parameter set, angles in radians (``Params.from_degrees`` at the edge).
         run: how to run (``RunSpec``; default ``RunSpec()``). Times in (d/g)^1/2.
-        progress: draw a progress bar on stderr (default: on a terminal, for long runs).
+        progress: draw a progress bar on stderr (``tqdm``; default: on a terminal, for long
+            runs), and a "compiling..." notice while JAX compiles (default: on a terminal).
+            ``False``: nothing on stderr.
         devices: ``None`` (one device), ``"all"`` or a count: the replicas split over them
             (``run_batch``).
         checkpoint: a folder: resumable (``run_batch``).
@@ -479,20 +545,27 @@ def simulate(params: Params, run: RunSpec | None = None, *, progress: bool | Non
     Returns:
         ``Result``: a mapping of the statistics: ``v_mean`` (N,) mean velocity per layer,
         bottom first, (g d)^1/2; ``Q``, ``E``, ``H_b``, ``Gamma_b``, ``H_s``, ``Gamma_s`` with
-        ``*_err`` standard errors; ``to_json()`` is the CLI's object.
+        ``*_err`` standard errors; ``to_json()`` is the CLI's object (with ``dtype``, the
+        precision), ``to_dataframe()`` one row.
 
     Raises:
-        ValueError: bad input (one line naming the parameter); ``SimulationError``: a run
+        TypeError: ``params`` not a ``Params`` or ``run`` not a ``RunSpec`` (one line naming
+        the argument). ValueError: bad input (one line naming the parameter), e.g.
+        ``t_average`` = 0 (no averaging window: ``check_window``). ``SimulationError``: a run
         blew up or stalled (never returned as NaN).
+    Warns:
+        UserWarning: ``run.batches`` more than the steps of the averaging window (then one
+        step per batch), naming both numbers.
     """
-    run = run or RunSpec()
+    run = RunSpec() if run is None else run
+    check_args(params, run)
     if np.ndim(params.phi) != 0:
         raise ValueError("simulate takes one parameter set; use sweep for several angles")
-    check_inputs(params, run)
+    check_inputs(params, run, devices=devices)
     raw, wall, comp = run_batch(params, run, progress=progress, devices=devices,
                                 checkpoint=checkpoint)
     raw0 = {k: v[0] for k, v in raw.items()}
-    return Result(params=param_echo(params), run=run_echo(run), stats=stats_of(raw0, run),
+    return Result(params=param_echo(params), run=result_run_echo(run), stats=stats_of(raw0, run),
                   raw=raw0, wall_s=wall, compile_s=comp)
 
 
@@ -509,20 +582,25 @@ def sweep(params: Params, phis_deg, run: RunSpec | None = None, *, progress: boo
 
     Returns:
         ``SweepResult``: a named tuple ``(results, wall_s, compile_s)`` with one ``Result`` per
-        angle, in the order given.
+        angle, in the order given; ``to_dataframe()`` has one row per angle.
+
+    Raises:
+        TypeError, ValueError, SimulationError: as ``simulate`` (``phis_deg`` must be numbers).
     """
-    run = run or RunSpec()
+    run = RunSpec() if run is None else run
+    check_args(params, run)
+    check_real("phis_deg", phis_deg, "real numbers (the incline angles, degrees)")
     phis = np.asarray(phis_deg, dtype=float).ravel()
     if phis.size == 0:
         raise ValueError("phi-range is empty: no angle to simulate")
     validate_finite("phi", phis, -90.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
     batched = Params(N=params.N, phi=np.radians(phis), phi_s=params.phi_s, rho=params.rho, J=params.J)
-    check_inputs(batched, run)
+    check_inputs(batched, run, devices=devices)
     raw, wall, comp = run_batch(batched, run, progress=progress, label="sweep", devices=devices,
                                 checkpoint=checkpoint)
     results = []
     for a in range(phis.size):
         raw_a = {k: v[a] for k, v in raw.items()}
-        results.append(Result(params=param_echo(batched, a), run=run_echo(run),
+        results.append(Result(params=param_echo(batched, a), run=result_run_echo(run),
                               stats=stats_of(raw_a, run), raw=raw_a, wall_s=wall, compile_s=comp))
     return SweepResult(results, wall, comp)

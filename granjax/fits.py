@@ -14,6 +14,9 @@ profile chi^2(phi_c) is minimised in one dimension (a grid, then golden-section 
 the covariance of (alpha, phi_c) is the Gauss-Newton (J^T W J)^-1 at the optimum, scaled by the
 reduced chi^2 when that exceeds 1 (errors under-stated by the inputs are not trusted).
 Angles in degrees at the edge, radians inside.
+
+``window_err`` is the error bar of the points of a ramp (one average per window, no batches
+inside a window): the scatter of neighbouring windows about their local trend.
 """
 
 from __future__ import annotations
@@ -22,7 +25,7 @@ import math
 
 import numpy as np
 
-__all__ = ["divergence_model", "fit_divergence", "fit_points", "fit_set"]
+__all__ = ["divergence_model", "fit_divergence", "fit_points", "fit_set", "window_err"]
 
 
 def divergence_model(phi_deg, alpha, phi_c_deg):
@@ -173,3 +176,43 @@ def fit_set(phis, H_b, H_b_err, flowing, N: int):
         return use, fit_divergence(phis[use], H_b[use], err[use])
     except ValueError:
         return use, None
+
+
+_MEDIAN_CHI2_1 = 0.454936423119572
+"""The median of a chi^2 variable with one degree of freedom (of z^2, z standard normal)."""
+
+
+def window_err(y, half_width: int = 3) -> np.ndarray:
+    """Standard error of each window average of a slow ramp (a series of consecutive window
+    means, ordered in time), from the scatter of neighbouring windows about their local trend:
+    the windows are the ramp's batches, and a window mean scatters about the quasi-static curve
+    by its own sampling error.
+
+    The second differences d_i = (y_{i-1} - 2 y_i + y_{i+1}) / sqrt(6) cancel a locally linear
+    trend and have the variance sigma^2 of one window's mean for independent windows; the error
+    at window i is sqrt(median(d_j^2) / 0.455) over the ``2 half_width + 1`` second differences
+    nearest to it (the median keeps a kink of the trend, such as the flow stopping, from
+    widening the bars of its neighbours; 0.455 is the median of chi^2_1). Windows correlated
+    beyond one window make it an underestimate. Non-finite points are left out (their error is
+    NaN).
+
+    Args:
+        y: (W,) window means along one ramp.
+        half_width: second differences taken on each side.
+
+    Returns:
+        np.ndarray: (W,) standard errors (same unit as ``y``); NaN where fewer than 3 finite
+        windows exist.
+    """
+    y = np.asarray(y, float).ravel()
+    out = np.full(y.size, np.nan)
+    ok = np.flatnonzero(np.isfinite(y))
+    if ok.size < 3:
+        return out
+    z = y[ok]
+    d2 = (z[:-2] - 2.0 * z[1:-1] + z[2:]) ** 2 / 6.0  # centred on z[1:-1]
+    for i in range(z.size):
+        c = min(max(i - 1, 0), d2.size - 1)  # the second difference centred nearest to i
+        lo, hi = max(c - half_width, 0), min(c + half_width + 1, d2.size)
+        out[ok[i]] = math.sqrt(float(np.median(d2[lo:hi])) / _MEDIAN_CHI2_1)
+    return out

@@ -17,14 +17,15 @@ from typing import Literal
 
 import equinox as eqx
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .integrators.base import AbstractIntegrator, from_method
 from .integrators.events import THETA_CATCH, V_CATCH
 from .integrators.stability import dt_stability_limit, imex_stability_limit
 
-__all__ = ["Params", "RunSpec", "REFERENCE", "validate_finite", "dt_stability_limit",
-           "imex_stability_limit", "V_CATCH", "THETA_CATCH"]
+__all__ = ["Params", "RunSpec", "REFERENCE", "validate_finite", "check_real", "check_type",
+           "dt_stability_limit", "imex_stability_limit", "V_CATCH", "THETA_CATCH"]
 
 
 
@@ -32,11 +33,43 @@ def _concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-def validate_finite(name: str, value, lo=None, hi=None, *, lo_open=False, hi_open=False, unit=""):
-    """Raise ``ValueError`` naming ``name``, its value and the allowed range when the value
-    is not finite or lies outside [lo, hi] (open ends where asked). Traced values pass."""
+_NOT_NUMBERS = "USObcmMV"  # numpy dtype kinds: strings, bytes, objects, bools, complex, dates
+
+
+def check_real(name: str, value, what: str = "a real number") -> None:
+    """Raise ``TypeError`` naming ``name`` when ``value`` is not a real number (or an array of
+    real numbers): a string such as ``"24"``, ``None``, a bool, a complex number. Traced values
+    pass. ``what`` says what it should be (the message's end)."""
     if not _concrete(value):
         return
+    try:
+        kind = np.asarray(value).dtype.kind
+    except Exception:  # e.g. a ragged list
+        kind = "O"
+    if kind in _NOT_NUMBERS and not (kind == "V" and jnp.issubdtype(
+            np.asarray(value).dtype, jnp.floating)):  # bfloat16 and friends are numbers
+        shown = repr(value) if len(repr(value)) <= 60 else repr(value)[:57] + "..."
+        raise TypeError(f"{name} = {shown} is a {type(value).__name__}: it must be {what}")
+
+
+def check_type(name: str, value, cls, what: str) -> None:
+    """Raise ``TypeError`` naming ``name`` when ``value`` is not an instance of ``cls``:
+    ``"{name} must be {what}, not {type}"`` (a dict gets the hint to unpack it)."""
+    if isinstance(value, cls):
+        return
+    hint = (f"; a dict of settings gives one as granjax.{cls.__name__}(**settings)"
+            if isinstance(value, dict) else "")
+    raise TypeError(f"{name} must be {what}, not {type(value).__name__}{hint}")
+
+
+def validate_finite(name: str, value, lo=None, hi=None, *, lo_open=False, hi_open=False, unit=""):
+    """Raise ``ValueError`` naming ``name``, its value and the allowed range when the value
+    is not finite or lies outside [lo, hi] (open ends where asked); ``TypeError`` when it is
+    not a real number at all (``check_real``: a string, None, a bool). Traced values pass."""
+    if not _concrete(value):
+        return
+    check_real(name, value, "a real number" + (" in degrees" if unit.strip() == "deg" else
+                                               f" ({unit.strip()})" if unit else ""))
     arr = np.asarray(value, dtype=float)
     lo_s = "-inf" if lo is None else f"{lo:g}"
     hi_s = "inf" if hi is None else f"{hi:g}"
@@ -79,6 +112,12 @@ class Params(eqx.Module):
     J: float | jax.Array
 
     def __check_init__(self):
+        if isinstance(self.N, (str, bytes)) or self.N is None:
+            raise TypeError(f"N = {self.N!r} is a {type(self.N).__name__}: it must be an "
+                            "integer >= 1 (number of moving layers)")
+        for name in ("phi", "phi_s", "rho", "J"):
+            check_real(name, getattr(self, name),
+                       "a real number in radians" if name.startswith("phi") else "a real number")
         if not isinstance(self.N, (int, np.integer)) or isinstance(self.N, bool) or self.N < 1:
             raise ValueError(f"N = {self.N!r} must be an integer >= 1 (number of moving layers)")
         validate_finite("phi", _deg(self.phi), -90.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
@@ -89,7 +128,9 @@ class Params(eqx.Module):
     @classmethod
     def from_degrees(cls, N: int = 50, phi: float = 24.0, phi_s: float = 40.0, rho: float = 1.0,
                      J: float = 0.5) -> "Params":
-        """Build from angles in **degrees** (phi, phi_s); the object stores radians."""
+        """Build from angles in **degrees** (phi, phi_s); the object stores radians.
+        ``TypeError`` for a value that is not a number (e.g. ``phi="24"``), ``ValueError`` for
+        one out of range."""
         validate_finite("phi", phi, -90.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
         validate_finite("phi_s", phi_s, 0.0, 90.0, lo_open=True, hi_open=True, unit=" deg")
         return cls(N=int(N) if isinstance(N, (int, np.integer)) and not isinstance(N, bool) else N,
@@ -205,6 +246,10 @@ class RunSpec(eqx.Module):
             raise ValueError(f"batching = {self.batching!r} must be one of 'auto', 'vmap', 'map'")
         if self.model not in ("trap", "averaged"):
             raise ValueError(f"model = {self.model!r} must be one of 'trap', 'averaged'")
+        for name in ("replicas", "batches", "chunk", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, (str, bytes)) or v is None:
+                raise TypeError(f"{name} = {v!r} is a {type(v).__name__}: it must be an integer")
         for name in ("replicas", "batches", "chunk"):
             v = getattr(self, name)
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:

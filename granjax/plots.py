@@ -1,12 +1,58 @@
-"""Matplotlib views of results (imported lazily: granjax itself needs no display)."""
+"""Matplotlib views of results (imported lazily: granjax itself needs no display).
+
+Conventions of every picture: each axis is labelled with its unit (depths in grain diameters
+[d], velocities in [(g d)^1/2], shear rates in [(g/d)^1/2], angles in [deg], times in
+[(d/g)^1/2], ratios "(dimensionless)"); layer axes tick at integers; every point with an error
+has its bar (ramp windows: ``granjax.fits.window_err``); curves that run off the scale are cut
+at the frame (``clip_curve``); the provenance footer sits in a strip of its own below
+everything else, legends never cover text.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
-from .fits import divergence_model
+from .fits import divergence_model, window_err
 
-__all__ = ["plot_profile", "plot_sweep", "draw_figure", "FIGURE_DRAWERS"]
+__all__ = ["plot_profile", "plot_sweep", "draw_figure", "FIGURE_DRAWERS", "UNITS", "clip_curve"]
+
+UNITS = {"H_b": "[d]", "H_s": "[d]", "Gamma_b": "[(g/d)^1/2]", "Gamma_s": "[(g/d)^1/2]",
+         "Q": "[d (g d)^1/2]", "E": "[g d]", "v_N": "[(g d)^1/2]", "phi": "[deg]",
+         "t": "[(d/g)^1/2]"}
+"""The unit of each flow measure (``granjax.observables.flow_measures``) in axis labels."""
+
+
+def clip_curve(x, y, top: float, bottom: float = -np.inf):
+    """A curve cut at the frame of the axes: the points beyond ``[bottom, top]`` become NaN
+    (gaps) and a point is inserted exactly on the edge where the curve crosses it, so the line
+    ends at the frame instead of running off the scale.
+
+    Args:
+        x, y: (n,) the curve, ``x`` ordered.
+        top, bottom: the y range shown.
+
+    Returns:
+        tuple: (x, y) numpy arrays, the crossings included.
+    """
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    xs, ys = [], []
+    for i in range(x.size):
+        if i:
+            for edge in (top, bottom):
+                y0, y1 = y[i - 1], y[i]
+                if np.isfinite(edge) and np.isfinite(y0) and np.isfinite(y1) and (y0 - edge) * (y1 - edge) < 0:
+                    xs.append(x[i - 1] + (edge - y0) / (y1 - y0) * (x[i] - x[i - 1]))
+                    ys.append(edge)
+        xs.append(x[i])
+        ys.append(y[i] if bottom <= y[i] <= top else np.nan)
+    return np.array(xs), np.array(ys)
+
+
+def _integer_ticks(axis):
+    """Integer ticks on a layer axis (``ax.xaxis`` or ``ax.yaxis``)."""
+    from matplotlib.ticker import MaxNLocator
+
+    axis.set_major_locator(MaxNLocator(integer=True, steps=[1, 2, 5, 10]))
 
 
 def plot_profile(result, ax=None, label=None):
@@ -33,6 +79,7 @@ def plot_profile(result, ax=None, label=None):
                 label=label or (f"phi = {phi:g} deg" if phi is not None else None))
     ax.set_xlabel("mean velocity v_n  [(g d)^1/2]")
     ax.set_ylabel("layer n (1 = bottom)")
+    _integer_ticks(ax.yaxis)
     ax.legend()
     return ax
 
@@ -56,8 +103,11 @@ def plot_sweep(results, keys=("H_b", "H_s"), ax=None):
         y = np.array([r[k] for r in results], float)
         e = np.array([r.stats.get(k + "_err", np.nan) for r in results], float)
         ax.errorbar(phis, y, yerr=np.where(np.isfinite(e), e, 0.0), fmt="o-", ms=3, label=k)
-    ax.set_xlabel("phi [deg]")
-    ax.set_ylabel(", ".join(keys))
+    ax.set_xlabel("incline angle phi [deg]")
+    units = list(dict.fromkeys(UNITS.get(k, "(as in Result)") for k in keys))
+    what = "flow depth " if all(k in ("H_b", "H_s") for k in keys) else \
+        "velocity gradient " if all(k.startswith("Gamma") for k in keys) else ""
+    ax.set_ylabel(what + ", ".join(keys) + " " + " ".join(units))
     ax.legend()
     return ax
 
@@ -91,15 +141,31 @@ def _mode_note(meta):
     return f"granjax {m} mode, stick-slip, dt = {meta.get('dt')}, git {str(sha)[:8]}"
 
 
+_FOOTER_IN = 0.2
+"""Height of the strip kept for the provenance footer under everything else (inches)."""
+
+
 def _finish(fig, meta, title=None):
+    """The title on top and the provenance footer in a strip of its own at the bottom: the
+    constrained layout is confined above the strip, so no axis label or legend reaches it."""
     fig.suptitle(title or meta.get("title", ""), fontsize=9)
-    fig.text(0.005, 0.002, _mode_note(meta), fontsize=6, color="0.4", ha="left", va="bottom")
+    h = _FOOTER_IN / fig.get_figheight()
+    fig.get_layout_engine().set(rect=(0.0, h, 1.0, 1.0 - h))
+    fig.text(0.005, 0.25 * h, _mode_note(meta), fontsize=6, color="0.4", ha="left", va="bottom")
     return fig
 
 
 def _err(e):
     e = np.asarray(e, float)
     return np.where(np.isfinite(e), e, 0.0)
+
+
+def _window_err(a, key):
+    """The error bars of a ramp series ``a[key]``: the stored ``key_err`` (written by
+    ``granjax reproduce``), else ``window_err`` of the series (data of older runs)."""
+    if f"{key}_err" in a:
+        return _err(a[f"{key}_err"])
+    return _err(window_err(a[key]))
 
 
 def draw_figure(name: str, arrays: dict, meta: dict, path) -> None:
@@ -161,7 +227,7 @@ def _fig3(a, meta):
     axp.legend(handles=[Patch(fc="tab:red", label="moving (free) layer"),
                         Patch(fc="tab:blue", label="trapped (held) layer"),
                         Patch(fc="0.55", label="fixed rough bottom")], loc="upper center",
-               bbox_to_anchor=(0.5, -0.06), fontsize=7, ncol=2)
+               bbox_to_anchor=(0.5, -0.09), fontsize=7, ncol=2)
     axp.set_title(f"one chain (dark) at phi = {float(a['phi_deg']):g} deg, final state", fontsize=8)
     v, e = np.asarray(a["v"]), _err(a["v_err"])
     n = np.arange(1, v.size + 1)
@@ -172,6 +238,7 @@ def _fig3(a, meta):
     axv.set_xlabel("mean downhill velocity v_n [(g d)^1/2]")
     axv.set_ylabel("layer n (1 = bottom, N = free surface)")
     axv.set_ylim(0, N + 1)
+    _integer_ticks(axv.yaxis)
     axv.legend(fontsize=7, loc="lower right")
     return _finish(fig, meta)
 
@@ -186,9 +253,11 @@ def _fig4(a, meta):
     import matplotlib
 
     cmap = matplotlib.colormaps["viridis"]
+    ve = _err(a["v_err"]) if "v_err" in a else np.zeros_like(v)
     for i, p in enumerate(phis):
         axx = ax[0][0] if p < reach else ax[0][1]
-        axx.plot(v[i], n, "-", color=cmap(i / max(len(phis) - 1, 1)), lw=1, label=f"{p:g} deg")
+        axx.errorbar(v[i], n, xerr=ve[i], fmt="-", color=cmap(i / max(len(phis) - 1, 1)), lw=1,
+                     elinewidth=0.6, label=f"{p:g} deg")
     ax[0][0].set_title(f"below {reach:g} deg (flow above a static bed)" if np.isfinite(reach)
                        else "all angles", fontsize=8)
     ax[0][1].set_title(f"from {reach:g} deg: the flow reaches the bottom (paper's inset)", fontsize=8)
@@ -196,16 +265,24 @@ def _fig4(a, meta):
         axx.set_xlabel("mean downhill velocity v_n [(g d)^1/2]")
         axx.set_ylabel("layer n (1 = bottom)")
         axx.set_ylim(0, N + 1)
+        _integer_ticks(axx.yaxis)
         if axx.lines:
             axx.legend(fontsize=6, ncol=2, loc="lower right")
     return _finish(fig, meta)
 
 
 def _ramp_axes(ax, a, key, label, marker):
+    """One measure along both ramps, one point per window with its error bar
+    (``_window_err``): filled, increasing phi; open, decreasing."""
     for tag, fill, txt in (("up", True, "increasing phi"), ("down", False, "decreasing phi")):
         p, y = np.asarray(a[f"{tag}_phi_deg"]), np.asarray(a[f"{tag}_{key}"])
-        ax.plot(p, y, marker, ms=4, lw=0, mfc=None if fill else "white",
-                label=f"{label}, {txt}", color="k" if key.endswith("_s") else "tab:blue")
+        c = "k" if key.endswith("_s") else "tab:blue"
+        ax.errorbar(p, y, yerr=_window_err(a, f"{tag}_{key}"), fmt=marker, ms=4, lw=0,
+                    elinewidth=0.6, mfc=c if fill else "white", mec=c, ecolor=c, color=c,
+                    label=f"{label}, {txt}")
+
+
+_RAMP_ERR_NOTE = "error bars: scatter of neighbouring windows (granjax.fits.window_err)"
 
 
 def _stage_setting(meta, key):
@@ -223,34 +300,45 @@ def _mark_depth_N(ax, meta, *, headroom: float, label: bool) -> None:
 
 @_drawer("fig5")
 def _fig5(a, meta):
-    fig, ax = _new()
+    fig, ax = _new(size=(6.4, 5.8))
     ax = ax[0][0]
     _ramp_axes(ax, a, "Gamma_s", "Gamma_s", "o")
     _ramp_axes(ax, a, "Gamma_b", "Gamma_b", "s")
     ax.plot(a["one_grain_phi_deg"], a["one_grain_v"], "-", color="tab:red", lw=1.2,
-            label="one grain on the rough bottom (exact orbit)")
+            label="one grain on the rough bottom:\nmean velocity / d (exact orbit)")
     rate = _stage_setting(meta, "rate")
     ax.set_xlabel("incline angle phi [deg]")
     ax.set_ylabel("velocity gradient Gamma [(g/d)^1/2]")
     ax.set_title(f"ramps at phi' = +-{rate:g} rad per time unit, N = "
-                 f"{(meta.get('settings') or {}).get('stage', {}).get('N')}", fontsize=8)
-    ax.legend(fontsize=7)
+                 f"{(meta.get('settings') or {}).get('stage', {}).get('N')}\n{_RAMP_ERR_NOTE}",
+                 fontsize=7)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.11), ncol=2)
     return _finish(fig, meta)
 
 
 @_drawer("fig6")
 def _fig6(a, meta):
-    fig, ax = _new()
+    fig, ax = _new(size=(6.4, 6.0))
     ax = ax[0][0]
     _ramp_axes(ax, a, "H_b", "H_b", "s")
     _ramp_axes(ax, a, "H_s", "H_s", "o")
-    est = np.asarray(a["trap_estimate_H"], float)
-    ax.plot(a["trap_estimate_phi_deg"], np.where(est < 1e3, est, np.nan), "-", color="tab:green",
-            lw=1, label="uncoupled trap estimate Gamma_s^2 / [1 - cos(phi_s - phi)]")
     _mark_depth_N(ax, meta, headroom=1.25, label=True)
+    top = ax.get_ylim()[1] if _stage_setting(meta, "N") else np.inf
+    p, est = np.asarray(a["trap_estimate_phi_deg"], float), np.asarray(a["trap_estimate_H"], float)
+    order = np.argsort(p)
+    x, y = clip_curve(p[order], est[order], top)
+    off = p[np.isfinite(est) & (est > top)]
+    ax.plot(x, y, "-", color="tab:green", lw=1,
+            label="uncoupled trap estimate Gamma_s^2 / [1 - cos(phi_s - phi)]\n(decreasing ramp"
+            + (f"; off the scale above {off.min():.1f} deg)" if off.size else ")"))
     ax.set_xlabel("incline angle phi [deg]")
     ax.set_ylabel("flow depth H [d]")
-    ax.legend(fontsize=7)
+    ax.set_title(_RAMP_ERR_NOTE, fontsize=7)
+    h, lab = ax.get_legend_handles_labels()
+    last = [i for i, t in enumerate(lab) if t.startswith("N =")]  # the data first, H = N last
+    order = [i for i in range(len(lab)) if i not in last] + last
+    ax.legend([h[i] for i in order], [lab[i] for i in order], loc="upper center",
+              bbox_to_anchor=(0.5, -0.11), ncol=2, fontsize=7)
     return _finish(fig, meta)
 
 
@@ -263,27 +351,31 @@ def _fig7(a, meta):
                     ms=3, lw=1, label=f"N = {N}")
     ax.set_xlabel("incline angle phi [deg]")
     ax.set_ylabel("flow depth H_b [d]")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="best")
     return _finish(fig, meta)
 
 
 def _sets_fig(a, meta, labels):
     fig, ax = _new()
     ax = ax[0][0]
+    _mark_depth_N(ax, meta, headroom=1.2, label=True)
+    top = ax.get_ylim()[1] if _stage_setting(meta, "N") else np.inf
     for i, name in enumerate(np.asarray(a["sets"]).tolist()):
         p, H, e = a[f"{name}_phis"], a[f"{name}_H_b"], _err(a[f"{name}_H_b_err"])
+        used = np.asarray(a[f"{name}_fit_used"], bool) if f"{name}_fit_used" in a else np.ones(len(p), bool)
         c = f"C{i}"
-        ax.errorbar(p, H, yerr=e, fmt="o", ms=3, color=c, label=labels.get(name, name))
+        lab = labels.get(name, name)
         if f"{name}_fit" in a:
             al, ale, pc, pce = np.asarray(a[f"{name}_fit"]).tolist()
-            used = np.asarray(a[f"{name}_fit_used"], bool)
+            lab += f"; fit: alpha = {al:.2f} +- {ale:.2f}, phi_c = {pc:.1f} +- {pce:.1f} deg"
             g = np.linspace(np.min(p[used]) - 1.0, pc - 0.3, 200)  # up to the divergence
-            ax.plot(g, divergence_model(g, al, pc), "-", color=c, lw=1,
-                    label=f"fit: alpha = {al:.2f} +- {ale:.2f}, phi_c = {pc:.1f} +- {pce:.1f} deg")
-    _mark_depth_N(ax, meta, headroom=1.2, label=False)
+            ax.plot(*clip_curve(g, divergence_model(g, al, pc), top, 0.0), "-", color=c, lw=1)
+        ax.errorbar(p[used], H[used], yerr=e[used], fmt="o", ms=3, color=c, label=lab)
+        ax.errorbar(p[~used], H[~used], yerr=e[~used], fmt="o", ms=3, color=c, mfc="white")
     ax.set_xlabel("incline angle phi [deg]")
     ax.set_ylabel("flow depth H_b [d]")
-    ax.legend(fontsize=6)
+    ax.set_title("filled: points fitted; open: not fitted (at rest, or saturated near N)", fontsize=7)
+    ax.legend(fontsize=6, loc="lower right")
     return _finish(fig, meta)
 
 
@@ -324,8 +416,8 @@ def _fig11(a, meta):
     a1.plot(np.asarray(a["viscous"]) / vN, zs, "--", color="tab:green", label="viscous: 1 - (z/H)^2")
     a1.plot(np.asarray(a["bagnold"]) / vN, zs, ":", color="tab:purple", label="Bagnold: 1 - (z/H)^3/2")
     a1.set_ylim(min(3.0, zs.max()), 0)
-    a1.set_xlabel("v / v_N")
-    a1.set_ylabel("depth z / H_b")
+    a1.set_xlabel("v / v_N (dimensionless)")
+    a1.set_ylabel("depth z / H_b (dimensionless)")
     a1.set_title(f"shapes scaled to the same v_N and H_b = {H:.1f}", fontsize=8)
     a1.legend(fontsize=7)
     return _finish(fig, meta)
@@ -335,13 +427,14 @@ def _fig11(a, meta):
 def _hyst(a, meta):
     fig, ax = _new(2, 1, size=(10, 4.5))
     a0, a1 = ax[0]
-    for tag, m, mfc, lab in (("up", "o", None, "increasing (random start at 16 deg)"),
-                             ("down", "o", "white", "decreasing (random start at 35 deg)"),
-                             ("rest", "^", None, "increasing from rest")):
+    for tag, m, mfc, c, lab in (("up", "o", None, "C0", "increasing (random start at 16 deg)"),
+                                ("down", "o", "white", "C1", "decreasing (random start at 35 deg)"),
+                                ("rest", "^", None, "C2", "increasing from rest")):
         if f"{tag}_phi_deg" not in a:
             continue
-        a0.plot(a[f"{tag}_phi_deg"], a[f"{tag}_vN"], m, ms=3.5, mfc=mfc, label=lab)
-        a1.plot(a[f"{tag}_phi_deg"], a[f"{tag}_H_b"], m, ms=3.5, mfc=mfc, label=lab)
+        for axx, key in ((a0, "vN"), (a1, "H_b")):
+            axx.errorbar(a[f"{tag}_phi_deg"], a[f"{tag}_{key}"], yerr=_window_err(a, f"{tag}_{key}"),
+                         fmt=m, ms=3.5, mfc=mfc, elinewidth=0.6, color=c, label=lab)
     phi_s = 40.0
     for axx in (a0, a1):
         axx.axvline(phi_s, color="0.5", ls="--", lw=0.8, label="phi_s")
@@ -351,7 +444,8 @@ def _hyst(a, meta):
                    label=f"onset from rest {float(a['onset_deg']):.2f} deg")
     a0.set_ylabel("surface velocity v_N [(g d)^1/2]")
     a1.set_ylabel("flow depth H_b [d]")
-    a0.legend(fontsize=6)
+    a1.set_title(_RAMP_ERR_NOTE, fontsize=7)
+    a0.legend(fontsize=6, loc="upper left")
     return _finish(fig, meta)
 
 
@@ -370,14 +464,16 @@ def _meta(a, meta):
     a0.axvline(float(a["phi_d1_deg"]), color="k", ls=":", lw=1,
                label=f"one-grain threshold {float(a['phi_d1_deg']):.2f} deg")
     a0.set_xlabel("incline angle phi [deg]")
-    a0.set_ylabel("fraction of random starts")
+    a0.set_ylabel("fraction of random starts (dimensionless)")
+    a0.set_ylim(0, 1)
     a0.set_title("state after the transient (random starts)", fontsize=8)
-    a0.legend(fontsize=6)
+    a0.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.13), ncol=3)
     a1.plot(a["ramp_phi_deg"], a["ramp_state"], "o-", ms=2.5, lw=0.8)
     a1.set_yticks(range(len(states)))
     a1.set_yticklabels(states, fontsize=7)
     a1.invert_xaxis()
     a1.set_xlabel("incline angle phi [deg] (decreasing ramp)")
+    a1.set_ylabel("state of the top layers (footnote [9])")
     a1.set_title("history: decreasing ramp from 16 deg", fontsize=8)
     return _finish(fig, meta)
 
@@ -402,7 +498,8 @@ def _full_compare(a, meta):
     if one.get("phi_d_full_deg") is not None:
         a0.axvline(one["phi_d_full_deg"], color="k", lw=0.6, ls="-.",
                    label=f"phi_d full {one['phi_d_full_deg']:.2f} deg")
-    a0.set(xlabel="incline angle phi [deg]", ylabel="mean velocity [(g d)^1/2]", title="N = 1 (exact)")
+    a0.set(xlabel="incline angle phi [deg]", ylabel="mean velocity [(g d)^1/2]")
+    a0.set_title("N = 1 (exact)", fontsize=8)
     a0.legend(fontsize=6)
     a1.plot(ph, a["n1_rho_fit_velocity"], "k-", label="rho of Eq. (7) matching v")
     if one.get("rho_paper") is not None:
@@ -410,7 +507,8 @@ def _full_compare(a, meta):
     if one.get("rho_fit_phi_d") is not None:
         a1.axhline(one["rho_fit_phi_d"], color="tab:green", ls="--",
                    label=f"rho matching phi_d: {one['rho_fit_phi_d']:.2f}")
-    a1.set(xlabel="incline angle phi [deg]", ylabel="effective rho", title="N = 1: effective rho of Eq. (7)")
+    a1.set(xlabel="incline angle phi [deg]", ylabel="effective rho of Eq. (7) (dimensionless)")
+    a1.set_title("N = 1: effective rho of Eq. (7)", fontsize=8)
     a1.legend(fontsize=6)
     prof_phis = np.asarray(a.get("profile_phis", []), float)
     for j, N in enumerate(Ns, start=1):
@@ -429,15 +527,16 @@ def _full_compare(a, meta):
             fit = d.get("fit")
             if fit and not fit.get("at_bound"):
                 g = np.linspace(phis.min(), fit["phi_c"] - 0.3, 100)
-                top.plot(g, divergence_model(g, fit["alpha"], fit["phi_c"]), "-", color=c, lw=0.6, alpha=0.6)
+                top.plot(*clip_curve(g, divergence_model(g, fit["alpha"], fit["phi_c"]), 1.15 * N, 0.0),
+                         "-", color=c, lw=0.6, alpha=0.6)
             if name == "full" and d.get("phi_d_rest_deg") is not None and d.get("phi_d_flow_deg") is not None:
                 top.axvspan(d["phi_d_rest_deg"], d["phi_d_flow_deg"], color="0.85", zorder=0,
                             label="phi_d bracket (full)")
         top.axhline(N, color="0.6", lw=0.8, ls="--")
         top.axhline(0.5 * N, color="0.8", lw=0.6, ls=":")
         top.set_ylim(-0.03 * N, 1.15 * N)
-        top.set(xlabel="incline angle phi [deg]", ylabel="flow depth H_b [d]",
-                title=f"N = {N}: H_b (open: at rest; star: H_b = N/2)")
+        top.set(xlabel="incline angle phi [deg]", ylabel="flow depth H_b [d]")
+        top.set_title(f"N = {N}: H_b (open: at rest; star: H_b = N/2)", fontsize=8)
         top.legend(fontsize=6)
         n = np.arange(1, N + 1)
         shown = sorted({int(np.argmin(np.abs(phis - x))) for x in prof_phis}) if prof_phis.size else []
@@ -446,7 +545,8 @@ def _full_compare(a, meta):
                 v, ve = a[f"N{N}_{name}_v"][i], _err(a[f"N{N}_{name}_v_err"][i])
                 bot.errorbar(v, n, xerr=ve, fmt=m, ls=ls, color=f"C{k}", ms=2.5, lw=0.9,
                              label=f"{styles[name][3]}, {phis[i]:g} deg")
-        bot.set(xlabel="mean velocity v_n [(g d)^1/2]", ylabel="layer n (1 = bottom)",
-                title=f"N = {N}: profiles (solid: full, dashed: Eq. (7) rho = 1)")
+        bot.set(xlabel="mean velocity v_n [(g d)^1/2]", ylabel="layer n (1 = bottom)")
+        bot.set_title(f"N = {N}: profiles (solid: full model, dashed: Eq. (7), rho = 1)", fontsize=8)
+        _integer_ticks(bot.yaxis)
         bot.legend(fontsize=5)
     return _finish(fig, meta)

@@ -37,6 +37,7 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
 from pathlib import Path
 
 import equinox as eqx
@@ -48,6 +49,7 @@ from . import checkpoint, drivers, model
 from .drivers import (
     Carry,
     advance_chunk,
+    check_args,
     default_dtype,
     raise_if_bad,
     split_run,
@@ -143,6 +145,7 @@ def _chunks(run: RunSpec, duration: float, what: str) -> int:
 def start(params: Params, run: RunSpec, replica: int = 0) -> Carry:
     """Initial carry of replica ``replica`` (key ``fold_in(PRNGKey(seed), replica)``, the
     same as ``granjax.simulate``), ``run.start`` random or rest."""
+    check_args(params, run)
     if np.ndim(params.phi) != 0:
         raise ValueError("ramp runs take one parameter set (scalar phi)")
     static, dyn = split_run(run)
@@ -192,9 +195,20 @@ def steady(params: Params, run: RunSpec, replica: int = 0, bar: Progress | None 
     Returns (marks (B + 1, N) at the batch boundaries, batch durations (B,), the final window
     records (snapshots of held/omega/theta at each batch end), the final carry).
     ``carry``: continue from this state (e.g. the end of the previous angle of a staircase)
-    instead of a fresh ``run.start``."""
+    instead of a fresh ``run.start``. Raises ``ValueError`` when ``run.t_average`` holds no
+    whole chunk; warns when ``run.batches`` is more than its chunks."""
+    check_args(params, run)
     n_tr = _chunks(run, run.t_transient, "t_transient")
     n_av = _chunks(run, run.t_average, "t_average")
+    T_c = run.chunk * run.dt
+    if n_av == 0:
+        raise ValueError(f"t_average = {run.t_average:g} holds no averaging window: the one-pile "
+                         f"runs average over whole chunks of chunk * dt = {T_c:g}; give "
+                         f"t_average >= {T_c:g}")
+    if run.batches > n_av:
+        warnings.warn(f"batches = {run.batches} is more than the {n_av} chunks of the averaging "
+                      f"window (t_average = {run.t_average:g}, chunk * dt = {T_c:g}): using "
+                      f"{n_av} batches of one chunk each", stacklevel=2)
     B = max(1, min(run.batches, n_av))
     per = max(1, n_av // B) if n_av else 0
     carry = start(params, run, replica) if carry is None else carry
@@ -217,6 +231,7 @@ def steady_point(params: Params, run: RunSpec, bar: Progress | None = None,
     replica (R, B, N); ``hops_batches``: net hops of each layer in each batch (R, B, N);
     ``carries``: the final state of each replica. ``carries``: start replica r from
     ``carries[r]`` instead of a fresh start (a staircase in angle)."""
+    check_args(params, run)
     marks, snaps_h, snaps_w, hops, durs, ends = [], [], [], [], None, []
     for r in range(run.replicas):
         m, durs, recs, end = steady(params, run, r, bar, None if carries is None else carries[r])
@@ -265,6 +280,7 @@ def ramp(params: Params, run: RunSpec, *, phi_from_deg: float, phi_to_deg: float
     ``Gamma_b``, ``H_s``, ``Gamma_s``, ``Q``, ``E`` (Eq. (8) of that profile), ``hops`` (N,),
     ``held_frac`` (N,), ``ke``, and the echo of the settings; ``wall_s``. The state is not
     kept (only the last window's snapshot: ``theta_end``, ``omega_end``, ``held_end``)."""
+    check_args(params, run)
     validate_finite("rate", abs(rate), 0.0, None, lo_open=True, unit=" rad per time unit")
     validate_finite("window", window, 0.0, None, lo_open=True)
     validate_finite("phi_from", phi_from_deg, -90.0, 90.0, lo_open=True, hi_open=True, unit=" deg")

@@ -25,6 +25,12 @@ otherwise *before JAX initialises*: ``XLA_FLAGS=--xla_force_host_platform_device
 granjax never sets it on import; ``granjax sweep --devices 4`` sets it for its own process
 (``request_devices``) and refuses clearly when JAX is already initialised with fewer devices.
 See ``docs/big_sweeps.md`` (also for the multi-host recipe).
+
+How many: ``request_devices`` asks for at most ``max_cpu_devices()`` emulated CPU devices, two
+per usable core (``os.sched_getaffinity``): emulated devices share the cores (beyond one per
+core they only take turns), and each compiles its own copy of the program (measured by a
+tester: 16 emulated devices on 2 cores, 85 s compiling and 3 GB). Real devices (GPUs, or CPU
+devices the environment already set up through XLA_FLAGS) are limited only by their count.
 """
 
 from __future__ import annotations
@@ -39,10 +45,28 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 __all__ = ["AXIS", "device_list", "make_mesh", "request_devices", "padded_size", "pad_rows",
-           "put", "to_host", "over_devices", "is_main_process"]
+           "put", "to_host", "over_devices", "is_main_process", "usable_cores",
+           "max_cpu_devices", "CPU_DEVICES_PER_CORE"]
 
 AXIS = "runs"
 _FLAG = "--xla_force_host_platform_device_count"
+
+CPU_DEVICES_PER_CORE = 2
+"""``request_devices`` asks for at most this many emulated CPU devices per usable core."""
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (``os.sched_getaffinity``; ``os.cpu_count()``)."""
+    try:
+        return max(len(os.sched_getaffinity(0)), 1)
+    except (AttributeError, OSError):  # pragma: no cover - not Linux
+        return max(os.cpu_count() or 1, 1)
+
+
+def max_cpu_devices() -> int:
+    """The most emulated CPU devices ``request_devices`` asks for:
+    ``CPU_DEVICES_PER_CORE`` per usable core."""
+    return CPU_DEVICES_PER_CORE * usable_cores()
 
 
 def _ask_cpu_devices(n: int) -> bool:
@@ -73,10 +97,23 @@ def request_devices(value) -> None:
     """Make ``value`` devices (``"all"``, an int, ``None``) available, for a CLI process: when
     JAX has not initialised yet, asks for ``n`` CPU devices (``jax_num_cpu_devices``; unless
     XLA_FLAGS already sets a count; GPUs are not affected). When JAX is already running with
-    fewer devices, raises ``ValueError`` saying to set XLA_FLAGS before starting Python."""
+    fewer devices, raises ``ValueError`` saying to set XLA_FLAGS before starting Python; a count
+    above ``max_cpu_devices()`` that the visible devices cannot give is refused (``ValueError``
+    naming the cores and the visible devices) before any device is emulated."""
     n = parse_devices(value)
     if not isinstance(n, int) or n == 1:
         return
+    if n > max_cpu_devices():  # more than emulated CPU devices may be: only real ones will do
+        devs = jax.devices()
+        if len(devs) >= n:
+            return
+        cores = usable_cores()
+        raise ValueError(
+            f"devices = {n}: this machine has {cores} core{'s' if cores != 1 else ''} and "
+            f"{len(devs)} visible {devs[0].platform} device{'s' if len(devs) != 1 else ''}; at "
+            f"most {max_cpu_devices()} emulated CPU devices ({CPU_DEVICES_PER_CORE} per core: "
+            f"more only take turns on the cores, each compiling its own program), or the "
+            f"{len(devs)} visible one{'s' if len(devs) != 1 else ''} (--devices all)")
     if _FLAG not in os.environ.get("XLA_FLAGS", ""):
         _ask_cpu_devices(n)
     have = len(jax.devices())

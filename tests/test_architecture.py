@@ -28,8 +28,8 @@ LAYERS = [
     # 3. validated parameters and run settings (RunSpec maps method names to integrators)
     ("params", ["granjax.params"]),
     # 4. running: drivers, results, devices, checkpoints, ramps
-    ("runs", ["granjax.results", "granjax.checkpoint", "granjax.sharding", "granjax.drivers",
-              "granjax.ramp"]),
+    ("runs", ["granjax.results", "granjax.checkpoint", "granjax.sharding", "granjax.resources",
+              "granjax.drivers", "granjax.ramp"]),
     # 5. studies built on the runs
     ("studies", ["granjax.full", "granjax.sensitivity", "granjax.fits", "granjax.plots",
                  "granjax.figdata"]),

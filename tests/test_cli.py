@@ -248,3 +248,143 @@ def test_python_m_granjax_simulate_json(entry_json):
     assert j["steps"] == 300 and j["method"] == "stickslip" and j["model"] == "trap"
     assert j["dissipated"] >= 0 and j["energy_start"] > 0
     assert any(v != 0 for v in j["v_mean"])  # phi = 24 deg from a random start flows
+
+
+# ------------------------------------------------------------------------ edges (issue 17)
+
+def test_no_abbreviated_flags_in_any_parser():
+    parser = cli.build_parser()
+    assert parser.allow_abbrev is False
+    assert set(parser.commands) == {"simulate", "sweep", "reproduce", "plot", "grad"}
+    assert all(p.allow_abbrev is False for p in parser.commands.values())
+    rc = cli.main(["sweep", "--phi", "22", "--phi-range", "20", "22", "1"])
+    assert rc == 2
+
+
+class _Full:
+    """A stream that fails like /dev/full."""
+
+    name = "<stdout>"
+
+    def write(self, s):
+        raise OSError(28, "No space left on device")
+
+    def flush(self):
+        raise OSError(28, "No space left on device")
+
+
+def test_emit_keeps_the_results_when_the_stream_fails(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    obj = {"Q": 1.5, "nan": float("nan"), "v_mean": [0.1, 0.2]}
+    with pytest.raises(cli.OutputError, match="No space left on device") as e:
+        cli.emit(obj, _Full(), True)
+    kept = Path(str(e.value).split("they are kept in ")[1])
+    assert kept.parent == tmp_path and json.loads(kept.read_text()) == {
+        "Q": 1.5, "nan": None, "v_mean": [0.1, 0.2]}
+    with pytest.raises(cli.OutputError, match="kept in"):  # a table: the JSON is kept
+        cli.emit(obj, _Full(), False, lambda o, out: out.write("table\n"))
+
+
+def test_write_failure_during_a_run_exits_74(capsys, monkeypatch):
+    def full_disk(*a, **k):
+        raise OSError(28, "No space left on device", "/ck/.batch.npz.1.tmp")
+
+    monkeypatch.setattr(S, "simulate", full_disk)
+    rc, out, err = _run(capsys, ["simulate", *TINY, "--json"])
+    assert rc == 74 and out == ""
+    assert err.strip() == ("granjax: error: could not write or read a file: /ck/.batch.npz.1.tmp "
+                           "(No space left on device)")
+
+
+def test_path_checks(tmp_path):
+    f = tmp_path / "f"
+    f.write_text("x")
+    with pytest.raises(cli.CLIError, match=r"is a file, not a folder \(--resume DIR"):
+        cli.check_folder("resume", "--resume", f)
+    with pytest.raises(cli.CLIError, match="cannot be a folder"):
+        cli.check_folder("out", "--out", f / "sub")
+    new = tmp_path / "a" / "b"
+    assert cli.check_folder("out", "--out", new) == new and not (tmp_path / "a").exists()
+    cli.check_folder("out", "--out", new, keep=True)
+    assert new.is_dir() and list(new.iterdir()) == []  # the probe file is gone
+    with pytest.raises(cli.CLIError, match=r"is a folder, not a file \(--output"):
+        cli.check_file("output", "--output", tmp_path)
+    cli.check_file("output", "--output", f)
+    assert f.read_text() == "x"  # an existing file is not changed
+    cli.check_file("output", "--output", tmp_path / "new" / "x.png")
+    assert not (tmp_path / "new" / "x.png").exists()
+
+
+def test_resume_hints():
+    p = cli.build_parser()
+    hint = lambda argv: cli.resume_hint(p.parse_args(argv))
+    assert hint(["sweep", "--phi-range", "20", "22", "1", "--resume", "ck"]) == \
+        "; rerun the same command with --resume ck to continue"
+    assert hint(["simulate"]) == "; add --resume DIR to make a run resumable"
+    assert hint(["reproduce", "--out", "figs"]) == \
+        f"; rerun the same command with --resume to continue from {Path('figs') / '.state'}"
+    assert hint(["reproduce", "--estimate"]) == ""
+    assert hint(["plot", "x"]) == ""
+
+
+def test_interrupt_exits_130_with_the_hint(capsys, monkeypatch):
+    def stop(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(S, "simulate", stop)
+    rc, out, err = _run(capsys, ["simulate", *TINY])
+    assert rc == 130 and out == ""
+    assert err.strip() == "granjax: interrupted; add --resume DIR to make a run resumable"
+
+
+def test_memory_refusal_in_process(capsys, monkeypatch):
+    monkeypatch.setenv("GRANJAX_MAX_MEMORY", "1GiB")
+    rc, out, err = _run(capsys, ["simulate", "--N", "20000", "--dt", "1e-5"])
+    assert rc == 2 and out == ""
+    assert err.startswith("granjax: error: N = 20000 needs ~") and "at most N ~" in err
+    assert err.rstrip().endswith("(--N)") and len(err.strip().splitlines()) == 1
+
+
+def test_simulate_resume_writes_a_checkpoint_and_reuses_it(capsys, tmp_path):
+    ck = tmp_path / "ck"
+    argv = ["simulate", *TINY, "--phi", "24", "--json", "--no-progress", "--resume", str(ck)]
+    rc, out, err = _run(capsys, argv)
+    assert rc == 0, err
+    assert (ck / "batch.npz").is_file()
+    rc2, out2, err2 = _run(capsys, argv)  # continues from the (finished) checkpoint
+    assert rc2 == 0, err2
+    a, b = _loads(out), _loads(out2)
+    assert a["v_mean"] == b["v_mean"] and a["hops"] == b["hops"]
+
+
+def test_resources_sizes_and_pools(monkeypatch):
+    from granjax import Params, RunSpec, resources
+
+    assert resources.parse_size("8GiB") == 8 * 2**30 and resources.parse_size("500MB") == 5 * 10**8
+    assert resources.parse_size("123") == 123 and resources.format_size(75 * 2**30) == "75 GiB"
+    assert resources.format_size(1.5 * 2**30) == "1.5 GiB" and resources.format_size(3 * 2**20) == "3 MiB"
+    with pytest.raises(ValueError, match="GRANJAX_MAX_MEMORY"):
+        resources.parse_size("lots")
+    monkeypatch.setenv("GRANJAX_MAX_MEMORY", "2GiB")
+    assert resources.available_memory() == (2 * 2**30, "GRANJAX_MAX_MEMORY")
+
+    class FakeGPU:
+        platform = "gpu"
+
+        def memory_stats(self):
+            return {"bytes_limit": 10 * 2**30, "bytes_in_use": 2**30}
+
+        def __str__(self):
+            return "cuda:0"
+
+    assert resources.device_memory(FakeGPU()) == (9 * 2**30, "free on cuda:0")
+    p = Params.from_degrees(N=4000, phi=24, phi_s=40, rho=1, J=0.5)
+    run = RunSpec(dt=1e-4)
+    e = resources.estimate(p, run, 1)
+    assert e.matrix_name == "P" and e.layout == "map" and e.fits
+    # one stick-slip run at large N: about 5 N x N matrices (2 copies of P, K, 2 temporaries)
+    assert 4.5 < (e.need_bytes - resources.COMPILE_BYTES) / (4000**2 * 8) < 6
+    big = resources.estimate(Params.from_degrees(N=40000, phi=24, phi_s=40, rho=1, J=0.5), run, 1)
+    assert not big.fits and 50 * 2**30 < big.need_bytes < 70 * 2**30
+    with pytest.raises(resources.ResourceError, match=r"^N = 40000 needs ~\d+ GiB for its 1 run"):
+        resources.check_fits(Params.from_degrees(N=40000, phi=24, phi_s=40, rho=1, J=0.5), run, 1)

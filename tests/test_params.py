@@ -1,10 +1,13 @@
-"""Input validation: bad values raise ValueError naming the parameter, value and range."""
+"""Input validation: bad values raise ValueError naming the parameter, value and range; values
+that are not numbers at all (a string angle) raise TypeError naming the parameter."""
 
 import math
 
+import jax.numpy as jnp
+import numpy as np
 import pytest
 
-from granjax.params import Params, RunSpec, dt_stability_limit
+from granjax.params import Params, RunSpec, check_type, dt_stability_limit
 
 
 def test_from_degrees_stores_radians():
@@ -64,3 +67,56 @@ def test_averaging_window_shorter_than_half_a_step_is_refused():
         RunSpec(dt=0.01, t_average=0.004)
     assert RunSpec(dt=0.01, t_average=0.0).n_steps(0.0) == 0  # an empty window, asked for
     assert RunSpec(dt=0.01, t_average=0.006).n_steps(0.006) == 1
+
+
+@pytest.mark.parametrize("build, name", [
+    (lambda: Params.from_degrees(phi="24"), "phi"),
+    (lambda: Params.from_degrees(phi_s="40"), "phi_s"),
+    (lambda: Params.from_degrees(rho="1"), "rho"),
+    (lambda: Params.from_degrees(J=None), "J"),
+    (lambda: Params.from_degrees(phi=[20.0, "x"]), "phi"),
+    (lambda: Params.from_degrees(phi=1j), "phi"),
+    (lambda: Params.from_degrees(N="5"), "N"),
+    (lambda: Params(N=3, phi="0.4", phi_s=0.7, rho=1.0, J=0.5), "phi"),
+    (lambda: Params(N=3, phi=0.4, phi_s=True, rho=1.0, J=0.5), "phi_s"),
+    (lambda: Params.from_degrees().replace(phi="0.4"), "phi"),
+])
+def test_values_that_are_not_numbers_are_type_errors(build, name):
+    # "24" used to be accepted (converted) and fail later, far from the cause
+    with pytest.raises(TypeError) as e:
+        build()
+    msg = str(e.value)
+    assert msg.startswith(name + " = ") and "must be" in msg and "\n" not in msg
+
+
+def test_the_angle_type_error_says_the_unit():
+    with pytest.raises(TypeError, match=r"^phi = '24' is a str: it must be a real number in degrees$"):
+        Params.from_degrees(phi="24")
+    with pytest.raises(TypeError, match=r"^phi = '0.4' is a str: it must be a real number in radians$"):
+        Params(N=3, phi="0.4", phi_s=0.7, rho=1.0, J=0.5)
+
+
+@pytest.mark.parametrize("kw, name", [
+    (dict(dt="0.01"), "dt"), (dict(t_average="100"), "t_average"),
+    (dict(t_transient=None), "t_transient"), (dict(omega0="1"), "omega0"),
+    (dict(replicas="2"), "replicas"), (dict(batches="10"), "batches"), (dict(seed="0"), "seed"),
+])
+def test_run_settings_that_are_not_numbers_are_type_errors(kw, name):
+    with pytest.raises(TypeError, match="^" + name + " = "):
+        RunSpec(**kw)
+
+
+def test_numbers_of_any_numeric_type_are_accepted():
+    assert Params.from_degrees(N=np.int64(3), phi=np.float32(24.0)).N == 3
+    assert Params.from_degrees(phi=24).phi == pytest.approx(math.radians(24.0))  # an int angle
+    assert Params.from_degrees(phi=jnp.asarray(24.0)).phi == pytest.approx(math.radians(24.0))
+    assert Params.from_degrees(phi=np.array([20.0, 24.0])).phi.shape == (2,)
+    assert Params.from_degrees(phi=[20.0, 24.0]).phi.shape == (2,)
+    assert RunSpec(dt=np.float64(0.01), replicas=np.int32(2)).replicas == 2
+
+
+def test_check_type_names_the_argument():
+    check_type("run", RunSpec(), RunSpec, "a granjax.RunSpec")
+    with pytest.raises(TypeError, match=r"^run must be a granjax\.RunSpec, not dict; a dict of "
+                                        r"settings gives one as granjax\.RunSpec\(\*\*settings\)$"):
+        check_type("run", {"dt": 0.01}, RunSpec, "a granjax.RunSpec")

@@ -1,13 +1,17 @@
 """The figure pipeline (granjax.reproduce, granjax.fits, granjax.figdata, granjax.plots,
 `granjax reproduce` / `granjax plot`):
 the guideline fit recovers known parameters, every figure is written with its data and JSON on
-tiny settings, `plot` redraws from the data alone, bad input exits 2.
+tiny settings, `plot` redraws from the data alone, bad input exits 2; a run into an earlier
+run's folder merges comparison.md and summary.json, Markdown cells are escaped, every drawn
+axis has a unit, layer axes integer ticks, no text under a legend or the footer, ramp points
+error bars.
 
 Tiny settings (N <= 20, seconds per stage): the file takes well under a minute on 2 cores.
 """
 
 import json
 import math
+import re
 
 import jax
 
@@ -205,7 +209,7 @@ def test_estimate_runs_nothing_and_full_costs_more(capsys):
     (["reproduce", "--dt", "-1", "--out", "x"], "--dt"),
     (["reproduce", "--seed", "-3", "--out", "x"], "--seed"),
     (["reproduce", "--quick"], "--out"),
-    (["plot", "/nonexistent/fig5"], "path"),
+    (["plot", "/nonexistent/fig5"], "DIR/FIG"),  # the argument, as cli.py names it
 ])
 def test_bad_input_exits_2_with_one_line(argv, flag, capsys, tmp_path):
     rc = cli.main(argv)
@@ -252,3 +256,125 @@ def test_full_compare_figure_is_physical_and_redraws(tiny, monkeypatch, capsys):
     assert cli.main(["plot", str(out / "full_compare")]) == 0
     assert png.is_file() and png.stat().st_size > 1000
     capsys.readouterr()
+
+
+# ------------------------------------------------------------------ merging, escaping, drawing
+
+def test_reproduce_into_an_earlier_folder_merges_and_reports_unreadable(tiny, tmp_path):
+    # two --only subsets into one folder (after the tiny fixture: its compiled stages are warm)
+    out = tmp_path / "merged"
+    cfg = R.tiny_config()
+    R.run(out, quick=True, only="fig3", cfg=cfg, progress=False, cmd="first run")
+    s2 = R.run(out, quick=True, only="fig5", cfg=cfg, progress=False, cmd="second run")
+    assert s2["figures"] == ["fig5"]  # what this run made
+    md = (out / "comparison.md").read_text()
+    rows = [l for l in md.splitlines() if l.startswith("| ") and "quantity" not in l]
+    assert any("| fig3 |" in r for r in rows) and any("| fig5 |" in r for r in rows)
+    assert "`first run`" in md and "`second run`" in md  # both runs named in the header
+    js = json.loads((out / "summary.json").read_text())
+    assert js["figures_in_folder"] == ["fig3", "fig5"] and js["unreadable"] == {}
+    assert js["per_figure"]["fig3"]["numbers"]["moving_layers_top"] is not None
+    assert js["per_figure"]["fig5"]["command"] == "second run"
+    # a figure folder present but unreadable is reported, not dropped
+    (out / "fig4").mkdir()
+    (out / "fig4" / "meta.json").write_text("{not json")
+    (out / "fig6").mkdir()  # empty
+    R.write_reports(out, dict(js), cmd="x", mode="tiny")
+    md = (out / "comparison.md").read_text()
+    assert "`fig4`" in md and "`fig6`" in md and "unreadable" in md
+    js = json.loads((out / "summary.json").read_text())
+    assert set(js["unreadable"]) == {"fig4", "fig6"} and js["figures_in_folder"] == ["fig3", "fig5"]
+
+
+def _unescaped_pipes(line):
+    return len(re.findall(r"(?<!\\)\|", line))
+
+
+def test_markdown_cells_are_escaped():
+    assert R.md_cell("a|b\nc\r\nd") == "a\\|b c d"
+    metas = {"metastable": dict(mode="tiny", command="granjax | tee\nlog", numbers=dict(
+        all_rest_up_to_deg=6.0, one_grain_threshold_deg=6.39, ramp_final_state="a|b\nc",
+        states_seen={"4": ["all at rest", "odd|state"]}))}
+    md = R.comparison(metas, "", "", unreadable={"fig4": "ValueError: x | y\nz"})
+    table = [l for l in md.splitlines() if l.startswith("|")]
+    assert len(table) == 4 and all(_unescaped_pipes(l) == 6 for l in table), table
+    assert "odd\\|state" in md and "\n" not in md.split("Command: ")[1].split("\n\n")[0]
+    assert "\n* `fig4`: ValueError: x | y z" in md
+    mixed = R.comparison({"fig4": dict(mode="quick", command="a", numbers=dict(reach_bottom_deg=25.0)),
+                          "hysteresis": dict(mode="full", command="b", numbers=dict(onset_from_rest_deg=40.0))})
+    assert "(quick and full modes)" in mixed and "| fig4 (quick mode) |" in mixed
+    assert "| hysteresis (full mode) |" in mixed and "* `a` (quick mode): fig4" in mixed
+
+
+_UNIT = re.compile(r"[\[(][^\])]+[\])]")
+
+
+def _drawn(out, fig):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from granjax import plots
+
+    _, arrays, meta = R.load_figure(out / fig)
+    f = plots.FIGURE_DRAWERS[fig](arrays, meta)
+    FigureCanvasAgg(f).draw()
+    return f, f.canvas.get_renderer()
+
+
+def _apart(a, b, tol=1.0):
+    return (a.x1 <= b.x0 + tol or b.x1 <= a.x0 + tol or a.y1 <= b.y0 + tol or b.y1 <= a.y0 + tol)
+
+
+def test_every_drawn_axis_has_a_unit_integer_layer_ticks_and_no_text_under_a_legend(tiny):
+    out, _ = tiny
+    for fig in R.FIGURES:
+        f, rend = _drawn(out, fig)
+        legends = [ax.get_legend() for ax in f.axes if ax.get_legend()] + list(f.legends)
+        boxes = [l.get_window_extent(rend) for l in legends]
+        texts = [t for t in [f._suptitle, *f.texts] if t is not None and t.get_text()]
+        for ax in f.axes:
+            for lab in (ax.get_xlabel(), ax.get_ylabel()):
+                assert lab and _UNIT.search(lab), (fig, lab)  # a unit, or "(dimensionless)"
+            if ax.get_ylabel().startswith("layer"):
+                lo, hi = sorted(ax.get_ylim())
+                ticks = [t for t in ax.get_yticks() if lo <= t <= hi]
+                assert ticks and all(float(t).is_integer() for t in ticks), (fig, ticks)
+            texts += [t for t in (ax.title, ax._left_title, ax._right_title) if t.get_text()]
+            axis_boxes = [ax.xaxis.get_tightbbox(rend), ax.yaxis.get_tightbbox(rend)]
+            for b in boxes:
+                for a in axis_boxes:
+                    assert a is None or _apart(a, b), (fig, "axis labels under a legend")
+        for t in texts:
+            tb = t.get_window_extent(rend)
+            for b in boxes:
+                assert _apart(tb, b), (fig, t.get_text(), "under a legend")
+        footer = f.texts[-1]
+        assert footer.get_text().startswith("granjax ")
+        fb = footer.get_window_extent(rend)
+        for ax in f.axes:  # the provenance footer is below everything (legends included)
+            assert _apart(fb, ax.get_tightbbox(rend)), (fig, "footer overlaps", ax.get_title())
+        for b in boxes:
+            assert _apart(fb, b)
+
+
+def test_ramp_points_have_error_bars_and_curves_stay_in_the_frame(tiny):
+    from matplotlib.container import ErrorbarContainer
+
+    from granjax import plots
+
+    out, _ = tiny
+    with np.load(out / "fig6" / "data.npz") as d:
+        for tag in ("up", "down"):
+            for k in ("H_b", "H_s", "Gamma_b", "Gamma_s", "vN"):
+                e = d[f"{tag}_{k}_err"]
+                assert e.shape == d[f"{tag}_phi_deg"].shape and np.all(np.isfinite(e) & (e >= 0))
+    f, _ = _drawn(out, "fig6")
+    ax = f.axes[0]
+    bars = [c for c in ax.containers if isinstance(c, ErrorbarContainer)]
+    assert len(bars) == 4 and all(c.has_yerr for c in bars)  # H_b, H_s, both ramps
+    top = ax.get_ylim()[1]
+    for line in ax.lines:
+        y = np.asarray(line.get_ydata(), float)
+        assert np.all(y[np.isfinite(y)] <= top + 1e-9)
+    x, y = plots.clip_curve([0.0, 1.0, 2.0, 3.0], [1.0, 3.0, 1.0, np.nan], top=2.0)
+    assert x.tolist() == [0.0, 0.5, 1.0, 1.5, 2.0, 3.0]
+    assert np.allclose(y[[0, 1, 3, 4]], [1.0, 2.0, 2.0, 1.0]) and np.isnan(y[2]) and np.isnan(y[5])

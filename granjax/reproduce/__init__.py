@@ -9,7 +9,10 @@ figures need (each a set of steady runs or ramps), then writes, for every figure
     DIR/X/meta.json   parameters, seeds, dt, durations, ramp rates, package versions, git
                       revision, wall times, and the figure's key numbers
 
-and ``DIR/comparison.md`` (the paper's numbers beside ours) and ``DIR/summary.json``.
+and ``DIR/comparison.md`` (the paper's numbers beside ours) and ``DIR/summary.json``. Into a
+folder that holds an earlier run's figures a run merges: its figures replace theirs, and
+comparison.md and summary.json are rewritten from every figure folder present (an unreadable
+one is reported there, not dropped).
 ``granjax plot DIR/X`` redraws a figure from its data alone (no simulation).
 
 Every number comes from the accurate default integrator (``stickslip``) in float64. Steady
@@ -31,8 +34,9 @@ The package, by concept:
     stages       Reproduction: the simulations (memoised, checkpointed)
     figures      one builder per figure (BUILDERS): the data of each picture
     classify     moving layers, footnote [9]'s states, where the flow survives
-    comparison   comparison.md (the paper's numbers beside ours)
-    pipeline     run (everything, end to end) and refit
+    comparison   comparison.md (the paper's numbers beside ours; md_cell escapes a cell)
+    pipeline     run (everything, end to end) and refit; a run into an earlier run's
+                 folder merges (collect_figures, write_reports)
     granjax.figdata  data.npz / data.csv / meta.json and the PNG (shared with
                      granjax.full.compare); granjax.fits the guideline fit; granjax.plots the
                      drawers
@@ -41,7 +45,7 @@ The package, by concept:
 from ..figdata import load_figure, redraw, write_figure
 from ..fits import fit_set
 from .classify import STATES, classify_top, flowing, moving_block, n_moving, phi_d, ramp_stop
-from .comparison import comparison
+from .comparison import comparison, md_cell
 from .config import (
                      COMPILE_S,
                      COST_S_PER_TU,
@@ -57,11 +61,12 @@ from .config import (
                      tiny_config,
 )
 from .figures import BUILDERS, build
-from .pipeline import refit, run
+from .pipeline import collect_figures, refit, run, write_reports
 from .stages import Reproduction
 
 __all__ = ["FIGURES", "TITLES", "SETS", "FIG_SETS", "STATES", "COST_S_PER_TU",
            "FULL_COST_S_PER_TU", "COMPILE_S", "config", "tiny_config", "parse_only",
            "stages_for", "estimate", "Reproduction", "BUILDERS", "build", "write_figure",
            "load_figure", "redraw", "comparison", "run", "refit", "fit_set", "classify_top",
-           "moving_block", "n_moving", "flowing", "phi_d", "ramp_stop"]
+           "moving_block", "n_moving", "flowing", "phi_d", "ramp_stop", "collect_figures",
+           "write_reports", "md_cell"]

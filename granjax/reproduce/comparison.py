@@ -1,11 +1,43 @@
 """The paper's numbers beside ours: comparison.md of ``granjax reproduce``, made from the
-figures' meta.json ``numbers`` alone (so ``--refit`` can rewrite it without simulating)."""
+figures' meta.json ``numbers`` alone (so ``--refit`` can rewrite it without simulating).
+
+A folder may hold figures of several runs (``--only`` subsets, ``--refit``): the header names
+every run (command, mode, date) and the figures it made, a row's figure cell names its mode
+when the modes differ, and figure folders that could not be read are listed under the table.
+Every cell is escaped (``md_cell``) so that a value holding ``|`` or a newline cannot break the
+table."""
 
 from __future__ import annotations
 
 import math
 
-__all__ = ["comparison"]
+__all__ = ["comparison", "md_cell", "md_row"]
+
+
+def md_cell(x) -> str:
+    """A value as the text of one Markdown table cell: newlines become spaces and ``|`` is
+    escaped as ``\\|`` (a raw ``|`` would end the cell).
+
+    Args:
+        x: any value (``str(x)`` is used).
+
+    Returns:
+        str: the cell's text, one line.
+    """
+    s = str(x).replace("\r\n", " ").replace("\n", " ").replace("\r", " ")
+    return s.replace("|", "\\|")
+
+
+def md_row(cells) -> str:
+    """One Markdown table row from cell values, each escaped by ``md_cell``.
+
+    Args:
+        cells: the values of the row's cells.
+
+    Returns:
+        str: ``| a | b | ... |``.
+    """
+    return "| " + " | ".join(md_cell(c) for c in cells) + " |"
 
 
 def _fmt(x, err=None, unit="", prec=3):
@@ -17,23 +49,30 @@ def _fmt(x, err=None, unit="", prec=3):
     return s + unit
 
 
-def comparison(metas: dict, cmd: str, mode: str) -> str:
+def comparison(metas: dict, cmd: str = "", mode: str = "", unreadable: dict | None = None) -> str:
     """The paper's stated numbers beside ours, as a markdown table (comparison.md).
 
     Args:
-        metas: ``{figure name: meta dict}`` of the figures made (their ``numbers``); rows of
-            figures not there are left out.
-        cmd: the command that made them (printed in the header).
-        mode: "quick", "full" or "tiny" (printed in the header).
+        metas: ``{figure name: meta dict}`` of the figures in the folder (their ``numbers``,
+            and ``mode``, ``command``, ``date`` for the header); rows of figures not there are
+            left out.
+        cmd: the command, for figures whose meta names none (and for an empty ``metas``).
+        mode: "quick", "full" or "tiny", likewise.
+        unreadable: ``{folder name: reason}`` of figure folders that could not be read (listed
+            under the table), or None.
 
     Returns:
         str: the markdown text, newline-terminated.
     """
     rows = []
     get = lambda f, *ks: _dig(metas.get(f, {}).get("numbers", {}), ks)
+    modes = {f: m.get("mode") or mode for f, m in metas.items()}
+    mixed = len(set(modes.values())) > 1
 
     def row(what, paper, ours, fig, note=""):
-        rows.append(f"| {what} | {paper} | {ours} | {fig} | {note} |")
+        if mixed and fig in modes:
+            fig = f"{fig} ({modes[fig]} mode)"
+        rows.append(md_row((what, paper, ours, fig, note)))
 
     if "fig3" in metas:
         row("moving layers at the surface at 24 deg (contiguous free layers, snapshots)", "7",
@@ -131,14 +170,37 @@ def comparison(metas: dict, cmd: str, mode: str) -> str:
                 f"full {_fmt(f.get('phi_half_deg'), f.get('phi_half_err_deg'), ' deg')}, "
                 f"Eq. (7) {_fmt(e.get('phi_half_deg'), e.get('phi_half_err_deg'), ' deg')}",
                 "full_compare", "")
-    head = [f"# Paper vs granjax ({mode} mode)", "",
-            f"Command: `{cmd}`", "",
-            "Our numbers come from the accurate stick-slip integrator (float64); the paper used a "
+    runs = {}  # (command, mode) -> (figures, latest date), in the order first met
+    for f, m in metas.items():
+        key = (m.get("command") or cmd, m.get("mode") or mode)
+        figs, date = runs.get(key, ([], ""))
+        runs[key] = (figs + [f], max(date, str(m.get("date") or "")))
+    if not runs:
+        runs[(cmd, mode)] = ([], "")
+    title_mode = " and ".join(dict.fromkeys(m for _, m in runs)) or "?"
+    head = [f"# Paper vs granjax ({title_mode} mode{'s' if ' and ' in title_mode else ''})", ""]
+    if len(runs) == 1:
+        (c, _), _ = next(iter(runs.items()))
+        head += [f"Command: `{_one_line(c)}`", ""]
+    else:
+        head += ["Made by several runs (the latest of each figure is kept):", ""]
+        head += [f"* `{_one_line(c)}` ({m} mode{', ' + d if d else ''}): {', '.join(figs)}"
+                 for (c, m), (figs, d) in runs.items()]
+        head += [""]
+    head += ["Our numbers come from the accurate stick-slip integrator (float64); the paper used a "
             "fixed-step RK4 whose statistics move with dt (README). Error bars are standard errors "
             "(replicas, else batch means). Quick-mode numbers are a smoke test, not the paper's "
             "statistics.", "",
             "| quantity | paper | ours | figure | note |", "|---|---|---|---|---|"]
-    return "\n".join(head + rows) + "\n"
+    tail = []
+    if unreadable:
+        tail = ["", "Figure folders present but unreadable (their rows are missing above):", ""]
+        tail += [f"* `{name}`: {_one_line(why)}" for name, why in unreadable.items()]
+    return "\n".join(head + rows + tail) + "\n"
+
+
+def _one_line(s) -> str:
+    return " ".join(str(s).split())
 
 
 def _dig(d, ks):

@@ -7,6 +7,9 @@ plotted points as columns (data.csv), and ``dict(numbers=..., settings=...)`` fo
 stages it came from). The pictures themselves are drawn by ``granjax.plots`` from that data.
 
 Angles in degrees, times in (d/g)^1/2, velocities in (g d)^1/2, depths in grain diameters.
+Error bars: standard errors from replicas or batch means; along a ramp (one average per
+window) from the scatter of neighbouring windows (``granjax.fits.window_err``, computed here
+from the windows' values: no simulated number changes).
 """
 
 from __future__ import annotations
@@ -18,7 +21,7 @@ import numpy as np
 
 from .. import exact
 from ..figdata import pad_columns
-from ..fits import fit_set
+from ..fits import fit_set, window_err
 from .classify import STATES, classify_top, flowing, moving_block, n_moving, phi_d, ramp_stop
 from .config import FIG_SETS, SETS
 from .stages import Reproduction
@@ -97,6 +100,16 @@ def _reversibility(d, u, lo=18.0):
                 above_deg=lo, windows=len(diffs))
 
 
+def _window_errors(arrays, table, tag, x, keys=("H_b", "H_s", "Gamma_b", "Gamma_s")):
+    """The error bars of a ramp's windows (``granjax.fits.window_err``: the scatter of
+    neighbouring windows about their local trend; a window holds one average, no batches) of
+    ``keys`` and the surface velocity, as ``{tag}_{key}_err`` in the arrays and the table."""
+    for k in keys:
+        if k in x:
+            arrays[f"{tag}_{k}_err"] = table[f"{tag}_{k}_err"] = window_err(x[k])
+    arrays[f"{tag}_vN_err"] = table[f"{tag}_vN_err"] = window_err(x["v"][:, -1])
+
+
 def _ramps_common(rep):
     """The part of Figs. 5, 6 and the hysteresis figure common to all three: both ramps'
     windows (arrays, table) and the ramp settings. Returns (down, up, arrays, table,
@@ -111,6 +124,7 @@ def _ramps_common(rep):
             table[f"{tag}_{k}"] = x[k]
         arrays[f"{tag}_vN"] = x["v"][:, -1]
         arrays[f"{tag}_n_moving"] = n_moving(x["hops"])
+        _window_errors(arrays, table, tag, x)
     table = pad_columns(table)
     settings = dict(stage=cfg["ramps"], run=d["run"], rate_units="rad per time unit",
                     rate_deg=math.degrees(cfg["ramps"]["rate"]))
@@ -279,6 +293,7 @@ def build_hysteresis(rep: Reproduction) -> tuple[dict, dict, dict]:
     for k in ("phi_deg", "H_b", "Gamma_s", "t"):
         arrays[f"rest_{k}"] = rr[k]
     arrays["rest_vN"] = rr["v"][:, -1]
+    _window_errors(arrays, {}, "rest", rr, keys=("H_b", "Gamma_s"))
     arrays["rest_n_moving"] = n_moving(rr["hops"])
     arrays["onset_deg"] = onset
     nums.update(onset_from_rest_deg=onset, onset_window_half_width_deg=half,

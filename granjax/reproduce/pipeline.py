@@ -1,6 +1,12 @@
 """``granjax reproduce`` end to end: run the stages of the chosen figures, write every figure
 (``granjax.figdata``), comparison.md and summary.json; ``refit`` redoes the guideline fits of
-Figs. 8-10 from their data alone."""
+Figs. 8-10 from their data alone.
+
+A run into a folder that holds figures of an earlier run merges: the figures it makes replace
+theirs, and comparison.md and summary.json are rewritten from every figure folder present
+(``collect_figures`` reads each back), so an ``--only`` subset never drops the other figures'
+rows. A figure folder that cannot be read is reported (log, comparison.md, summary.json), not
+dropped silently."""
 
 from __future__ import annotations
 
@@ -16,11 +22,11 @@ from ..figdata import load_figure, redraw, write_data, write_figure
 from ..fits import fit_set
 from ..provenance import git_revision, jsonable, versions
 from .comparison import comparison
-from .config import COMPILE_S, FIG_SETS, TITLES, config, estimate, parse_only
+from .config import COMPILE_S, FIG_SETS, FIGURES, TITLES, config, estimate, parse_only
 from .figures import build
 from .stages import Reproduction
 
-__all__ = ["PAPER", "run", "refit"]
+__all__ = ["PAPER", "run", "refit", "collect_figures", "write_reports"]
 
 PAPER = "Andreotti & Douady, Phys. Rev. E 63, 031305 (2001)"
 """The paper reproduced (recorded in every meta.json)."""
@@ -50,8 +56,10 @@ def run(out, *, quick: bool, only=None, dt: float = 0.01, seed: int = 0, progres
             tests).
 
     Returns:
-        dict: the summary (also summary.json): mode, figures, stage_wall_s ({stage: s}),
-        wall_s (s), plan (``estimate``), versions, git, command.
+        dict: the summary (also summary.json): mode, figures (those this run made),
+        stage_wall_s ({stage: s}), wall_s (s), plan (``estimate``), versions, git, command,
+        and the folder's figures (``write_reports``): figures_in_folder, unreadable,
+        per_figure.
     """
     figs = parse_only(only) if isinstance(only, (str, type(None))) else tuple(only)
     log = log or sys.stderr
@@ -64,7 +72,6 @@ def run(out, *, quick: bool, only=None, dt: float = 0.01, seed: int = 0, progres
     log.write(f"granjax reproduce ({cfg['mode']}): {len(figs)} figures, {len(plan)} stages, "
               f"estimated {sum(r['estimate_s'] for r in plan) + COMPILE_S * len(plan):.0f} s\n")
     ver, git = versions(), git_revision()
-    metas = {}
     for fig in figs:
         arrays, table, info = build(rep, fig)
         meta = dict(figure=fig, title=TITLES[fig], paper=PAPER,
@@ -75,13 +82,11 @@ def run(out, *, quick: bool, only=None, dt: float = 0.01, seed: int = 0, progres
                     versions=ver, git=git, date=_utc_now(),
                     stage_wall_s={k: v for k, v in rep.walls.items()}, **info)
         png = write_figure(out, fig, arrays, table, meta)
-        metas[fig] = meta
         log.write(f"  wrote {png}\n")
     wall = time.perf_counter() - t0
-    (out / "comparison.md").write_text(comparison(metas, cmd, cfg["mode"]))
     summary = dict(mode=cfg["mode"], figures=list(figs), stage_wall_s=rep.walls, wall_s=wall,
                    plan=plan, versions=ver, git=git, command=cmd)
-    (out / "summary.json").write_text(json.dumps(jsonable(summary), indent=1))
+    summary = write_reports(out, summary, cmd=cmd, mode=cfg["mode"], log=log)
     log.write(f"granjax reproduce: done in {wall:.1f} s wall ("
               + ", ".join(f"{k} {v:.1f} s" for k, v in rep.walls.items()) + f"); see {out / 'comparison.md'}\n")
     return summary
@@ -89,8 +94,8 @@ def run(out, *, quick: bool, only=None, dt: float = 0.01, seed: int = 0, progres
 
 def refit(out) -> list[Path]:
     """Recompute the guideline fits of the parameter-set figures (Figs. 8-10) from their data
-    and rewrite their data, meta and PNG, then ``out/comparison.md`` from every figure's
-    meta.json. No simulation.
+    and rewrite their data, meta and PNG, then ``out/comparison.md`` and ``out/summary.json``
+    from every figure folder present (``write_reports``). No simulation.
 
     Args:
         out: the folder of a ``run``.
@@ -121,9 +126,73 @@ def refit(out) -> list[Path]:
         meta["refit"] = dict(date=_utc_now(), git=git_revision())
         write_data(out / fig, arrays, meta)
         pngs.append(redraw(out / fig))
-    metas = {f: load_figure(out / f)[2] for f in TITLES if (out / f / "meta.json").is_file()}
-    if metas:
-        any_meta = next(iter(metas.values()))
-        (out / "comparison.md").write_text(comparison(metas, any_meta.get("command", ""),
-                                                      any_meta.get("mode", "")))
+    base = {}
+    try:
+        base = json.loads((out / "summary.json").read_text())
+    except (OSError, ValueError):
+        pass  # none, or unreadable: rewritten with the folder's figures only
+    write_reports(out, base if isinstance(base, dict) else {}, log=sys.stderr)
     return pngs
+
+
+def collect_figures(out) -> tuple[dict, dict]:
+    """Read back every figure folder of ``out`` (``out/X`` for X in ``FIGURES``): its meta.json
+    and data.npz (``granjax.figdata.load_figure``).
+
+    Args:
+        out: the folder of a ``run``.
+
+    Returns:
+        tuple: ``({figure: meta dict}`` of the readable figures, in ``FIGURES`` order,
+        ``{figure: reason})`` of the folders present that could not be read (no or broken
+        meta.json or data.npz, or a meta.json naming another figure).
+    """
+    out = Path(out)
+    metas, bad = {}, {}
+    for fig in FIGURES:
+        d = out / fig
+        if not d.is_dir():
+            continue
+        try:
+            name, _, meta = load_figure(d)
+            if name != fig:
+                raise ValueError(f"its meta.json names figure {name!r}")
+        except Exception as e:  # any corruption of the files: reported, never fatal
+            bad[fig] = f"{type(e).__name__}: {e}"
+            continue
+        metas[fig] = meta
+    return metas, bad
+
+
+def write_reports(out, summary: dict, *, cmd: str = "", mode: str = "", log=None) -> dict:
+    """Rewrite ``out/comparison.md`` and ``out/summary.json`` from every figure folder present
+    (``collect_figures``), so that they hold the figures of earlier runs into the same folder
+    beside the new ones; unreadable folders are reported (``log``, both files).
+
+    Args:
+        out: the folder of a ``run``.
+        summary: the run-level entries of summary.json (``run``'s; ``refit`` passes the old
+            summary.json); the folder's entries are added or replaced.
+        cmd, mode: the command and mode, for figures whose meta.json names none.
+        log: a writable text stream for the unreadable folders (None: silent).
+
+    Returns:
+        dict: ``summary`` with figures_in_folder (names, ``FIGURES`` order), unreadable
+        ({folder: reason}) and per_figure ({figure: mode, command, date, git commit, dt,
+        seed, stage_wall_s, numbers}) added, as written to summary.json.
+    """
+    out = Path(out)
+    metas, bad = collect_figures(out)
+    for fig, why in bad.items():
+        if log is not None:
+            log.write(f"  warning: {out / fig} is unreadable and left out of comparison.md ({why})\n")
+    (out / "comparison.md").write_text(comparison(metas, cmd, mode, unreadable=bad))
+    per = {f: dict(mode=m.get("mode"), command=m.get("command"), date=m.get("date"),
+                   git=(m.get("git") or {}).get("commit"), dt=m.get("dt"), seed=m.get("seed"),
+                   stage_wall_s=m.get("stage_wall_s"), numbers=m.get("numbers"))
+           for f, m in metas.items()}
+    summary = dict(summary, figures_in_folder=list(metas), unreadable=bad, per_figure=per)
+    tmp = out / "summary.json.tmp"
+    tmp.write_text(json.dumps(jsonable(summary), indent=1))
+    tmp.replace(out / "summary.json")
+    return summary

@@ -1,0 +1,313 @@
+"""The command line at its edges (issue 17): every failure mode gives its exit code and one
+line in granjax's words, and what cannot run is refused before anything is compiled.
+
+Every test runs ``python -m granjax`` in a subprocess (so the exit code, stdout and stderr are
+the real ones) with ``JAX_LOG_COMPILES=1``: a refusal's stderr must hold no ``Compiling`` line
+(it came before compilation) and it must be quick. Runs that do happen are tiny (N = 3, a few
+steps). ``GRANJAX_MAX_MEMORY`` fixes the memory the estimate may use, so the numbers do not
+depend on the machine.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--N", "3", "--t-transient", "0", "--t-average", "0.05", "--dt", "0.01", "--batches",
+        "5", "--no-progress"]
+REFUSAL_S = 20.0  # a refusal: Python, the JAX import and an eval_shape (about 3 s of CPU; the
+# wall time is longer on a loaded 2-core box); a compilation of the stick-slip program alone
+# takes longer than that here
+
+
+def env(**extra):
+    e = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+             JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"), JAX_LOG_COMPILES="1",
+             GRANJAX_MAX_MEMORY="4GiB")
+    e.pop("XLA_FLAGS", None)
+    e.update(extra)
+    return e
+
+
+def granjax(*argv, cwd=None, stdout=subprocess.PIPE, timeout=300, **extra):
+    """(exit code, stdout, stderr lines without JAX's compile log, the full stderr, seconds)."""
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "granjax", *argv], cwd=cwd or ROOT, env=env(**extra),
+                       stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=timeout)
+    dt = time.perf_counter() - t0
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip() and not _jax_log(ln)]
+    return p.returncode, p.stdout, lines, p.stderr, dt
+
+
+def _jax_log(line: str) -> bool:
+    return line.startswith(("Compiling ", "Finished ")) or "jax._src" in line
+
+
+def refused(rc, out, lines, err, dt, *, words=(), flag=None, code=2, strict=True):
+    """A refusal: the exit code, nothing on stdout, one granjax line, no traceback, no
+    compilation (``strict``: not even of a one-operation helper; else none of the run's
+    programs), quick."""
+    assert rc == code, err
+    assert not out
+    assert len(lines) == 1, err
+    assert lines[0].startswith("granjax: error: "), err
+    assert "Traceback" not in err
+    for w in words:
+        assert w in lines[0], lines[0]
+    if flag:
+        assert flag in lines[0], lines[0]
+    compiled = [ln for ln in err.splitlines() if ln.startswith("Compiling ")]
+    if not strict:  # the stability check converts a few scalars (tiny jit(...) helpers)
+        compiled = [ln for ln in compiled if "batch" in ln or "pile" in ln]
+    assert not compiled, f"refused only after compiling: {compiled[:2]}"
+    assert dt < REFUSAL_S, f"a refusal took {dt:.1f} s"
+    return lines[0]
+
+
+# ------------------------------------------------------------------------ cannot fit
+
+@pytest.mark.parametrize("N", ["1000000", "100000", "40000"])
+def test_too_large_N_is_refused_saying_what_fits(N):
+    line = refused(*granjax("simulate", "--N", N), flag="(--N)",
+                   words=(f"N = {N} needs ~", "GiB", f"the {N} x {N} matrix P",
+                          "GiB are available", "at most N ~"))
+    most = int(line.split("at most N ~ ")[1].split()[0])
+    assert 1000 < most < int(N)
+
+
+def test_too_many_replicas_are_refused():
+    line = refused(*granjax("simulate", "--N", "3", "--replicas", "100000000"),
+                   flag="(--replicas)", words=("replicas = 100000000", "100000000 runs",
+                                               "at most ~", "runs fit"))
+    assert "GiB" in line
+
+
+def test_a_sweep_too_large_names_angles_and_replicas():
+    refused(*granjax("sweep", "--N", "3000", "--phi-range", "20", "30", "0.1", "--replicas", "8",
+                     "--dt", "1e-4"),
+            flag="(--replicas)", words=("808 runs (101 parameter sets x 8 replicas)", "runs fit",
+                                        "replica"))
+
+
+def test_a_machine_limit_below_one_run_is_refused():
+    refused(*granjax("simulate", *TINY, GRANJAX_MAX_MEMORY="1MiB"), words=("N = 3 needs",
+                                                                            "not even N = 1"))
+
+
+def test_malformed_memory_limit_is_bad_input():
+    refused(*granjax("simulate", *TINY, GRANJAX_MAX_MEMORY="lots"),
+            words=("GRANJAX_MAX_MEMORY = 'lots'",))
+
+
+def test_too_many_devices_are_refused():
+    line = refused(*granjax("sweep", *TINY, "--phi-range", "20", "22", "1", "--devices", "99"),
+                   flag="(--devices)", words=("devices = 99: this machine has",
+                                              "emulated CPU devices", "--devices all"))
+    assert "visible cpu device" in line
+
+
+# ------------------------------------------------------------------------ paths
+
+@pytest.fixture()
+def a_file(tmp_path):
+    f = tmp_path / "a_file"
+    f.write_text("keep me\n")
+    return f
+
+
+def test_resume_at_a_file_is_refused(a_file):
+    refused(*granjax("sweep", *TINY, "--phi-range", "20", "22", "1", "--resume", str(a_file)),
+            flag="--resume", words=("is a file, not a folder",))
+    assert a_file.read_text() == "keep me\n"
+    refused(*granjax("simulate", *TINY, "--resume", str(a_file / "sub")), flag="--resume",
+            words=("cannot be a folder",))
+
+
+@pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs /proc")
+def test_paths_that_cannot_be_created_are_refused(tmp_path):
+    refused(*granjax("sweep", *TINY, "--phi-range", "20", "22", "1", "--resume", "/proc/x"),
+            flag="--resume", words=("'/proc/x' cannot be created",))
+    refused(*granjax("simulate", *TINY, "--resume", "/proc/x"), flag="--resume")
+    refused(*granjax("reproduce", "--quick", "--out", "/proc/x"), flag="--out",
+            words=("out = '/proc/x' cannot be created",))
+    fig = tmp_path / "fig3"
+    fig.mkdir()
+    refused(*granjax("plot", str(fig), "--output", "/proc/x.png"), flag="--output",
+            words=("output = '/proc/x.png' cannot be written",))
+
+
+def test_out_at_a_file_and_output_at_a_folder_are_refused(a_file, tmp_path):
+    refused(*granjax("reproduce", "--quick", "--out", str(a_file)), flag="--out",
+            words=("is a file, not a folder",))
+    fig = tmp_path / "fig3"
+    fig.mkdir()
+    refused(*granjax("plot", str(fig), "--output", str(tmp_path)), flag="--output",
+            words=("is a folder, not a file",))
+    refused(*granjax("plot", str(tmp_path / "nowhere")), words=("does not exist",))
+
+
+def test_path_checks_leave_nothing_behind(tmp_path):
+    """Checking a new --resume / --out folder creates it only to probe it: a run refused
+    afterwards (here for memory) leaves no folder; a file in the path is refused."""
+    refused(*granjax("simulate", *TINY, "--resume", str(tmp_path / "new" / "ck"),
+                     GRANJAX_MAX_MEMORY="1MiB"), words=("N = 3 needs",))
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "a").write_text("")
+    refused(*granjax("simulate", *TINY, "--resume", str(tmp_path / "a" / "b")), flag="--resume",
+            words=("cannot be a folder",))
+    assert (tmp_path / "a").is_file()
+
+
+# ------------------------------------------------------------------------ checkpoints
+
+def _sweep_resume(ck):
+    return granjax("sweep", *TINY, "--phi-range", "20", "22", "1", "--resume", str(ck), "--json")
+
+
+def test_random_bytes_checkpoint_is_refused_and_left_untouched(tmp_path):
+    ck = tmp_path / "ck"
+    ck.mkdir()
+    junk = os.urandom(4096)
+    (ck / "batch.npz").write_bytes(junk)
+    line = refused(*_sweep_resume(ck),
+                   words=(f"the checkpoint {ck / 'batch.npz'} is corrupted or not a granjax "
+                          f"checkpoint (it is not an .npz archive); delete it or choose another "
+                          f"--resume folder",))
+    assert "pickle" not in line
+    assert (ck / "batch.npz").read_bytes() == junk
+
+
+def test_truncated_checkpoint_is_refused_and_left_untouched(tmp_path):
+    import numpy as np
+
+    from granjax import checkpoint
+
+    ck = tmp_path / "ck"
+    checkpoint.save(ck / "batch.npz", {"leaf0": np.zeros(100)}, {"kind": "granjax.run_batch"},
+                    done=0)
+    data = (ck / "batch.npz").read_bytes()[:300]
+    (ck / "batch.npz").write_bytes(data)
+    refused(*_sweep_resume(ck), words=("is corrupted or not a granjax checkpoint (a truncated "
+                                       "or damaged archive", "delete it"))
+    assert (ck / "batch.npz").read_bytes() == data
+
+
+# ------------------------------------------------------------------------ argparse
+
+def test_no_abbreviations():
+    line = refused(*granjax("sweep", "--phi", "22", "--phi-range", "20", "22", "1", *TINY),
+                   words=("unrecognized arguments: --phi 22", "did you mean --phi-range"))
+    assert "ambiguous" not in line
+    refused(*granjax("simulate", "--rep", "2", *TINY), words=("unrecognized arguments: --rep",
+                                                              "--replicas"))
+    refused(*granjax("simulate", "--jso"), words=("unrecognized arguments: --jso",))
+
+
+def test_bad_value_and_unknown_command():
+    refused(*granjax("simulate", "--N", "0"), flag="(--N)", words=("N = 0",))
+    refused(*granjax("simulate", "--N", "x"), words=("--N",))
+    refused(*granjax("simulate", "--N", "3", "--dt", "5"), flag="(--dt)", words=("stability limit",),
+            strict=False)
+    refused(*granjax("bogus"), words=("invalid choice",))
+
+
+# ------------------------------------------------------------------------ runs that fail late
+
+def test_write_failure_keeps_the_results(tmp_path):
+    """stdout is /dev/full: the run's results go to a fallback file named on stderr, exit 74."""
+    if not Path("/dev/full").exists():
+        pytest.skip("needs /dev/full")
+    with open("/dev/full", "w") as full:
+        rc, _, lines, err, _ = granjax("simulate", *TINY, "--json", cwd=tmp_path, stdout=full)
+    assert rc == 74, err
+    assert "Traceback" not in err and "Exception ignored" not in err
+    msg = [ln for ln in lines if ln.startswith("granjax: error: ")]
+    assert len(msg) == 1 and "could not write the results to <stdout>" in msg[0], err
+    assert "No space left on device" in msg[0]
+    kept = Path(msg[0].split("they are kept in ")[1].strip())
+    assert kept.parent == tmp_path and kept.name.startswith("granjax-results-")
+    j = json.loads(kept.read_text())
+    assert j["N"] == 3 and len(j["v_mean"]) == 3 and "versions" in j
+
+    with open("/dev/full", "w") as full:  # the table too: the fallback holds the JSON
+        rc, _, lines, err, _ = granjax("simulate", *TINY, cwd=tmp_path, stdout=full)
+    assert rc == 74 and "they are kept in" in err
+
+
+def _child(code: str, *extra):
+    """Run ``code`` (which patches granjax) and then the CLI with ``extra`` in a subprocess."""
+    prog = f"import sys\n{code}\nfrom granjax.cli import main\nsys.exit(main({list(extra)!r}))\n"
+    p = subprocess.run([sys.executable, "-c", prog], cwd=ROOT, env=env(), text=True,
+                       capture_output=True, timeout=300)
+    lines = [ln for ln in p.stderr.splitlines() if ln.strip() and not _jax_log(ln)]
+    return p.returncode, p.stdout, lines, p.stderr
+
+
+def test_simulation_error_exits_1():
+    rc, out, lines, err = _child(
+        "from granjax import drivers\n"
+        "def boom(*a, **k):\n"
+        "    raise drivers.SimulationError('the run at phi = 24 deg (replica 0) blew up near t = 3')\n"
+        "drivers.simulate = boom", "simulate", *TINY, "--json")
+    assert rc == 1 and not out and "Traceback" not in err
+    assert lines == ["granjax: simulation failed: the run at phi = 24 deg (replica 0) blew up "
+                     "near t = 3"]
+
+
+@pytest.mark.parametrize("resume", [True, False])
+def test_interrupt_says_how_to_continue(tmp_path, resume):
+    extra = ["--resume", str(tmp_path / "ck")] if resume else []
+    rc, out, lines, err = _child(
+        "from granjax import drivers\n"
+        "def stop(*a, **k):\n"
+        "    raise KeyboardInterrupt\n"
+        "drivers.sweep = stop", "sweep", *TINY, "--phi-range", "20", "22", "1", *extra)
+    assert rc == 130 and not out and "Traceback" not in err
+    if resume:
+        assert lines == [f"granjax: interrupted; rerun the same command with --resume "
+                         f"{tmp_path / 'ck'} to continue"]
+    else:
+        assert lines == ["granjax: interrupted; add --resume DIR to make a run resumable"]
+
+
+def test_ctrl_c_during_a_resumable_sweep_then_resume(tmp_path):
+    """A real SIGINT once the first checkpoint is written: exit 130 with the hint; the same
+    command then finishes from the checkpoint."""
+    ck = tmp_path / "ck"
+    argv = [sys.executable, "-m", "granjax", "sweep", "--N", "3", "--t-transient", "0",
+            "--t-average", "400", "--dt", "0.01", "--batches", "2", "--phi-range", "20", "21",
+            "1", "--no-progress", "--resume", str(ck), "--json"]
+    p = subprocess.Popen(argv, cwd=ROOT, env=env(JAX_LOG_COMPILES="0"), text=True,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        t0 = time.perf_counter()
+        while not (ck / "batch.npz").exists() and p.poll() is None:
+            if time.perf_counter() - t0 > 240:
+                pytest.fail("no checkpoint after 240 s")
+            time.sleep(0.05)
+        if p.poll() is not None:
+            pytest.skip("the sweep finished before it could be interrupted")
+        p.send_signal(signal.SIGINT)
+        out, err = p.communicate(timeout=120)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    if p.returncode == 0:
+        pytest.skip("the sweep finished before the interrupt arrived")
+    assert p.returncode == 130, err
+    assert err.strip().splitlines()[-1] == (f"granjax: interrupted; rerun the same command with "
+                                            f"--resume {ck} to continue")
+    assert "Traceback" not in err and not out
+    done = subprocess.run(argv, cwd=ROOT, env=env(JAX_LOG_COMPILES="0"), text=True,
+                          capture_output=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert len(json.loads(done.stdout)["results"]) == 2
