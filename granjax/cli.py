@@ -668,8 +668,7 @@ def _cmd_simulate(args, out) -> None:
             resources.check_fits(params, full.full_run(run), run.replicas)
             res = full.simulate_full(params, run, progress=args.progress,
                                      checkpoint=args.resume)
-        else:
-            resources.check_fits(params, run, run.replicas)
+        else:  # simulate checks the memory itself (drivers.check_inputs), before compiling
             res = drivers.simulate(params, run, progress=args.progress, checkpoint=args.resume)
     emit(res.to_json() | _provenance(), out, args.json, _table_simulate)
 
@@ -688,7 +687,7 @@ def _cmd_sweep(args, out) -> None:
         raise CLIError(f"{' '.join(str(e).split())} (--devices)") from None
     check_resume(args.resume)
     with _precision(args.float32):
-        resources.check_fits(params, run, len(phis) * run.replicas, devices=args.devices)
+        # sweep checks the memory itself (drivers.check_inputs), before compiling
         results, wall, comp = drivers.sweep(params, phis, run, progress=args.progress,
                                             devices=args.devices, checkpoint=args.resume)
     if not sharding.is_main_process():  # several hosts: process 0 reports
