@@ -128,12 +128,25 @@ def advance_chunk(sys: System, c: Carry, n, run: RunSpec, loop_kind: str | None 
 def advance(sys: System, c: Carry, n_steps, run: RunSpec, loop_kind: str | None = None) -> Carry:
     """Advance by n_steps grid steps in chunks of ``run.chunk`` with a check after each.
     n_steps may be traced (one compilation for every length) or a Python int (scan: reverse-
-    mode differentiable with loop_kind='checkpointed')."""
-    full, rem = n_steps // run.chunk, n_steps % run.chunk
-    c = lax.fori_loop(0, full, lambda i, cc: advance_chunk(sys, cc, run.chunk, run, loop_kind), c)
-    if isinstance(rem, int) and rem == 0:
-        return c
-    return advance_chunk(sys, c, rem, run, loop_kind)
+    mode differentiable with loop_kind='checkpointed').
+
+    A traced n_steps runs one loop over its n_steps // chunk full chunks and then the remainder
+    chunk (possibly of 0 steps: its end-of-chunk work and checks still run, as they always
+    have), so the integrator is traced and compiled once, not once for the full chunks and
+    again for the remainder; the chunks, and so the numbers, are unchanged.
+    """
+    if not isinstance(n_steps, int):
+        n_steps = jnp.asarray(n_steps)
+        full = n_steps // run.chunk
+
+        def body(i, cc):
+            n = jnp.where(i < full, run.chunk, n_steps - full * run.chunk)
+            return advance_chunk(sys, cc, n, run, loop_kind)
+        return lax.fori_loop(0, full + 1, body, c)
+    full, rem = divmod(n_steps, run.chunk)
+    if full:  # a static length: scan (reverse-mode differentiable); no empty loop traced
+        c = lax.fori_loop(0, full, lambda i, cc: advance_chunk(sys, cc, run.chunk, run, loop_kind), c)
+    return advance_chunk(sys, c, rem, run, loop_kind) if rem else c
 
 
 def start(sys: System, key, run: RunSpec, loop_kind: str | None = None) -> Carry:

@@ -49,8 +49,9 @@ The semi-implicit method (``granjax.integrators.imex``): ``imex_advance`` (its `
 ``shifted_solve`` (structured O(N)) and ``shifted_solve_dense`` (dense) solves of
 (K + diag(d)) x = b.
 
-The RK4 pieces (``granjax.integrators.rk4``): ``rk4_step`` (one classical step written out),
-``GenericRK4`` (diffrax's generic explicit RK machinery on the same tableau).
+The RK4 pieces: ``rk4_step`` (``granjax.integrators.rk4``: one classical step written out),
+``GenericRK4`` (``granjax.integrators.rk4_solvers``: diffrax's generic explicit RK machinery on
+the same tableau; importing ``granjax.internal`` imports diffrax).
 
 Devices (``granjax.sharding``): ``parse_devices`` (``None``, ``"all"`` or a positive int from a
 CLI string or a Python value).
@@ -79,7 +80,8 @@ from .integrators.imex import advance as imex_advance
 from .integrators.imex import shifted_solve, shifted_solve_dense
 from .integrators.naive import advance as naive_advance
 from .integrators.naive import vector_field, wrap
-from .integrators.rk4 import GenericRK4, rk4_step
+from .integrators.rk4 import rk4_step
+from .integrators.rk4_solvers import GenericRK4
 from .integrators.stickslip import acceleration, iterate, rank_one, reaction, violation
 from .integrators.stickslip import advance as stickslip_advance
 from .integrators.stickslip import init_state as stickslip_init_state

@@ -5,7 +5,8 @@ import diffrax
 import jax.numpy as jnp
 import numpy as np
 
-from granjax.integrators.rk4 import ClassicalRK4, GenericRK4, rk4_step
+from granjax.integrators.rk4 import rk4_step
+from granjax.integrators.rk4_solvers import ClassicalRK4, GenericRK4
 
 
 def _solve(f, y0, n, solver=None):

@@ -111,7 +111,7 @@ B, N, dtype) serves every step count, step and angle."""
 
 
 def _advance_one_generic(sys0, phi, st, n, dt):
-    """``naive.advance`` stepping with ``granjax.integrators.rk4.GenericRK4`` (diffrax's generic explicit
+    """``naive.advance`` stepping with ``granjax.integrators.rk4_solvers.GenericRK4`` (diffrax's generic explicit
     RK machinery, stages in an inner loop, on the same tableau) instead of the unrolled
     ``ClassicalRK4``: what the library's naive step cost before it was unrolled."""
     return internal.naive_advance(with_angle(sys0, phi), st, n, dt, solver=internal.GenericRK4())
@@ -547,7 +547,7 @@ def _markdown(res: dict, quick: bool) -> str:
           "'limit (GEMM)' uses the numpy GEMM rate (the machine's best flop rate), 'limit (loop)' "
           "the in-cache scalar product loop.", "",
           "## Naive RK4: JAX (vmapped) vs numba", "",
-          "'JAX' is `granjax.integrators.naive.advance`: the diffrax solver `granjax.integrators.rk4.ClassicalRK4` "
+          "'JAX' is `granjax.integrators.naive.advance`: the diffrax solver `granjax.integrators.rk4_solvers.ClassicalRK4` "
           "(an `AbstractSolver` whose `step` unrolls the four stages); 'JAX plain' is the same "
           "vector field, tableau and wrap with `granjax.integrators.rk4.rk4_step` called directly, without "
           "the solver class (`_advance_one_plain`): the two should cost the same.", "",
@@ -583,7 +583,7 @@ def _markdown(res: dict, quick: bool) -> str:
               f"| fusions | {row('fusions')} | | |", "",
               "diffrax's generic explicit RK step runs its stages in an inner `eqxi.while_loop` "
               "(stage buffers written by dynamic-update-slice), so XLA cannot fuse across stages. "
-              "That is why `granjax.integrators.rk4.ClassicalRK4` is its own `diffrax.AbstractSolver` with the "
+              "That is why `granjax.integrators.rk4_solvers.ClassicalRK4` is its own `diffrax.AbstractSolver` with the "
               "stages unrolled (same tableau, same numbers to round-off: `tests/test_rk4.py`)."]
     if res.get("driver"):
         L += ["", "### The driver path (what `granjax sweep --method naive` runs), float64", "",

@@ -5,7 +5,8 @@
 * ``IMEX``: the naive re-indexing with the quadratic friction linearly implicit.
 
 ``METHODS`` maps the names of ``RunSpec(method=...)`` / ``--method`` to the classes. The modules
-hold the machinery: ``rk4`` (the solver class), ``naive``, ``stickslip``, ``imex``, ``events``
+hold the machinery: ``rk4`` (the tableau and the step written out), ``rk4_solvers`` (the diffrax
+solver classes: imported on first use, with diffrax), ``naive``, ``stickslip``, ``imex``, ``events``
 (event location) and ``heldset`` (catch clusters, settling the held set), both shared with the
 full model, ``loops`` (the one seam to ``equinox.internal``), ``stability`` (step limits).
 """

@@ -258,7 +258,7 @@ def _wrapping_init(sys: System, theta, omega, held, loop: str) -> PileState:
 
 class NaiveRK4(AbstractIntegrator):
     """The design card's baseline: diffrax fixed-step classical RK4
-    (``granjax.integrators.rk4.ClassicalRK4``), angles wrapped after each step
+    (``granjax.integrators.rk4_solvers.ClassicalRK4``), angles wrapped after each step
     (``granjax.integrators.naive``). First order at the traps (it integrates across the kink);
     kept for comparisons."""
 

@@ -1,7 +1,8 @@
 """The design card's baseline: diffrax fixed-step classical RK4, angles wrapped after each step.
 
-Each step is ``ClassicalRK4().step`` (``granjax.integrators.rk4``: a diffrax solver with the stages
-unrolled) on y = (theta, theta', dissipated) with
+Each step is ``ClassicalRK4().step`` (``granjax.integrators.rk4_solvers``: a diffrax solver with
+the stages unrolled, imported with diffrax when the method first steps) on
+y = (theta, theta', dissipated) with
 theta'' = K^-1 W g(theta, theta'); afterwards every theta outside [-phi_s, phi_s] is
 re-indexed (theta -> theta -+ 2 phi_s, k += +-1). It ignores the kink at the trap: a step that
 straddles a crossing integrates the wrong force for part of the step (first-order error), and
@@ -11,18 +12,25 @@ README's measurements); the default method is ``stickslip``.
 
 from __future__ import annotations
 
-import diffrax
+import functools
+
 import equinox as eqx
 import jax.numpy as jnp
 from jax import lax
 
 from .. import model
 from ..system import PileState, System
-from .rk4 import ClassicalRK4
+from . import rk4_solvers
 
 __all__ = ["advance", "step", "fixed_steps", "wrap", "vector_field"]
 
-_SOLVER = ClassicalRK4()
+
+@functools.cache
+def _diffrax_parts():
+    """(``ClassicalRK4()``, ``diffrax.ODETerm(vector_field)``), built on first use: importing
+    diffrax is left to the first naive step, so a stick-slip process never pays it."""
+    import diffrax
+    return rk4_solvers.ClassicalRK4(), diffrax.ODETerm(vector_field)
 
 
 def vector_field(t, y, sys: System):
@@ -46,8 +54,6 @@ def vector_field(t, y, sys: System):
     return omega, acc, model.dissipation_rate(omega, sys.rho)
 
 
-_TERM = diffrax.ODETerm(vector_field)
-
 
 def wrap(theta, k, phi_s):
     """Re-index theta into (-phi_s, phi_s]: theta = wrapped - 2 phi_s * hops.
@@ -67,7 +73,7 @@ def wrap(theta, k, phi_s):
     return theta + 2 * phi_s * hops, k + hops
 
 
-def step(sys: System, theta, omega, k, dissipated, dt, solver=_SOLVER):
+def step(sys: System, theta, omega, k, dissipated, dt, solver=None):
     """One naive step: ``solver.step`` (default ``ClassicalRK4()``) of length dt on
     (theta, theta', dissipated), then theta re-indexed into (-phi_s, phi_s] (k += hops).
     Returns (theta, omega, k, dissipated). Pure jnp (the stages are unrolled), so it runs under
@@ -80,12 +86,14 @@ def step(sys: System, theta, omega, k, dissipated, dt, solver=_SOLVER):
         k: (N,) net forward re-indexings (float).
         dissipated: scalar energy dissipated so far, m g d.
         dt: step, time units (scalar; may be traced).
-        solver: a diffrax solver for ``vector_field`` (``ClassicalRK4``, ``GenericRK4``; static).
+        solver: a diffrax solver for ``vector_field`` (static; ``None``: ``ClassicalRK4()``;
+            ``GenericRK4()``).
     Returns:
         (theta, omega, k, dissipated) after the step: (N,) wrapped angles (rad), (N,) theta'
         (rad per time unit), (N,) hop counts, the scalar dissipated energy (m g d).
     """
-    y1, _, _, _, _ = solver.step(_TERM, 0.0, dt, (theta, omega, dissipated), sys, None,
+    default, term = _diffrax_parts()
+    y1, _, _, _, _ = (default if solver is None else solver).step(term, 0.0, dt, (theta, omega, dissipated), sys, None,
                                  made_jump=False)
     theta, omega, D = y1
     theta, k = wrap(theta, k, sys.phi_s)
@@ -119,9 +127,9 @@ def fixed_steps(st: PileState, n_steps: int, dt, one_step) -> PileState:
     return lax.fori_loop(0, n_steps, body, st)
 
 
-def advance(sys: System, st: PileState, n_steps: int, dt, solver=_SOLVER) -> PileState:
+def advance(sys: System, st: PileState, n_steps: int, dt, solver=None) -> PileState:
     """``n_steps`` naive steps of ``dt`` with the diffrax solver ``solver`` (default
-    ``ClassicalRK4()``; ``granjax.integrators.rk4.GenericRK4()`` gives the same numbers at about
+    ``None``: ``ClassicalRK4()``; ``granjax.integrators.rk4_solvers.GenericRK4()`` gives the same numbers at about
     twice the cost, for the benchmarks).
 
     Every layer moves: the held mask is ignored (the wrapping methods start with nothing held).
@@ -131,7 +139,7 @@ def advance(sys: System, st: PileState, n_steps: int, dt, solver=_SOLVER) -> Pil
         st: the state (``PileState``).
         n_steps: number of steps, a Python int or a traced integer.
         dt: step, time units (scalar; may be traced).
-        solver: the diffrax solver of each step (static).
+        solver: the diffrax solver of each step (static; ``None``: ``ClassicalRK4()``).
     Returns:
         ``PileState`` after n_steps steps (see ``fixed_steps``).
     """
