@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import resource
 import signal
 import subprocess
 import sys
@@ -23,9 +24,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--N", "3", "--t-transient", "0", "--t-average", "0.05", "--dt", "0.01", "--batches",
         "5", "--no-progress"]
-REFUSAL_S = 20.0  # a refusal: Python, the JAX import and an eval_shape (about 3 s of CPU; the
-# wall time is longer on a loaded 2-core box); a compilation of the stick-slip program alone
-# takes longer than that here
+REFUSAL_CPU_S = 10.0  # a refusal: Python, the JAX import and an eval_shape, about 3 s of the
+# child's CPU time; a run that compiles its programs first takes longer than that. CPU time, not
+# wall time: a loaded box stretches the wall time of the same work (21-34 s at load ~19)
 
 
 def env(**extra):
@@ -38,13 +39,20 @@ def env(**extra):
 
 
 def granjax(*argv, cwd=None, stdout=subprocess.PIPE, timeout=300, **extra):
-    """(exit code, stdout, stderr lines without JAX's compile log, the full stderr, seconds)."""
-    t0 = time.perf_counter()
+    """(exit code, stdout, stderr lines without JAX's compile log, the full stderr, the child's
+    CPU seconds)."""
+    t0 = _children_cpu_s()
     p = subprocess.run([sys.executable, "-m", "granjax", *argv], cwd=cwd or ROOT, env=env(**extra),
                        stdout=stdout, stderr=subprocess.PIPE, text=True, timeout=timeout)
-    dt = time.perf_counter() - t0
+    dt = _children_cpu_s() - t0
     lines = [ln for ln in p.stderr.splitlines() if ln.strip() and not _jax_log(ln)]
     return p.returncode, p.stdout, lines, p.stderr, dt
+
+
+def _children_cpu_s() -> float:
+    """User + system CPU seconds of the finished child processes of this process."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
 
 
 def _jax_log(line: str) -> bool:
@@ -71,7 +79,7 @@ def refused(rc, out, lines, err, dt, *, words=(), flag=None, code=2, strict=True
     if not strict:  # the stability check converts a few scalars (tiny jit(...) helpers)
         compiled = [ln for ln in compiled if "batch" in ln or "pile" in ln]
     assert not compiled, f"refused only after compiling: {compiled[:2]}"
-    assert dt < REFUSAL_S, f"a refusal took {dt:.1f} s"
+    assert dt < REFUSAL_CPU_S, f"a refusal took {dt:.1f} s of CPU"
     return lines[0]
 
 
