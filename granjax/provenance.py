@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["versions", "git_revision", "provenance", "jsonable", "granjax_version"]
+__all__ = ["versions", "git_revision", "porcelain_paths", "provenance", "jsonable", "granjax_version"]
 
 PACKAGES = ("granjax", "jax", "jaxlib", "numpy", "equinox", "diffrax", "matplotlib", "scipy")
 """Packages whose versions are recorded."""
@@ -55,6 +55,18 @@ def versions() -> dict:
     return out
 
 
+def porcelain_paths(status: str) -> list[str]:
+    """The paths of ``git status --porcelain`` output: each line is two status letters, a space
+    and the path (the leading space of " M path" is part of the status: never strip the text).
+
+    Args:
+        status: the command's stdout.
+    Returns:
+        list of str: the paths, in git's order.
+    """
+    return [line[3:] for line in status.splitlines() if line.strip()]
+
+
 def git_revision() -> dict:
     """The git commit of the running code and whether tracked files were modified.
 
@@ -66,11 +78,11 @@ def git_revision() -> dict:
     try:
         rev = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
                              text=True, timeout=10).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
-                                "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return dict(commit=rev or None, dirty=bool(dirty),
-                    modified=[line[3:] for line in dirty.splitlines()] if dirty else [])
+        status = subprocess.run(["git", "-C", str(root), "status", "--porcelain",
+                                 "--untracked-files=no"],
+                                capture_output=True, text=True, timeout=10).stdout
+        modified = porcelain_paths(status)
+        return dict(commit=rev or None, dirty=bool(modified), modified=modified)
     except (OSError, subprocess.SubprocessError):
         return dict(commit=None, dirty=None, modified=[])
 

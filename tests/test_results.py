@@ -110,3 +110,11 @@ def test_rows_keep_nan_as_no_estimate():
     r = Result(params=dict(N=2, phi=24.0), run=dict(dtype="float64"), stats=stats, raw={})
     row = r.row()
     assert math.isnan(row["H_b_err"]) and row["H_b"] == 1.0 and row["dtype"] == "float64"
+
+
+def test_porcelain_paths_keep_every_character():
+    # " M path": the first status letter is a space; the first path once lost its first letter
+    from granjax.provenance import porcelain_paths
+    status = " M granjax/drivers.py\nM  README.md\nMM docs/cli.md\n"
+    assert porcelain_paths(status) == ["granjax/drivers.py", "README.md", "docs/cli.md"]
+    assert porcelain_paths("") == []
