@@ -84,7 +84,7 @@ from .progress import Progress
 from .results import RampResult
 from .system import System
 
-__all__ = ["with_angle", "chunk_angles", "start", "advance_windows", "steady", "steady_point",
+__all__ = ["with_angle", "chunk_angles", "start", "advance_windows", "run_window", "steady", "steady_point",
            "ramp", "RAD_PER_DEG", "PAPER_RATE", "STATE_KEYS", "MIN_HOPS", "FLOW_LAYERS",
            "check_ramp", "hopping", "hopping_layers", "window_states", "ramp_direction", "phi_d_of",
            "phi_stop_of", "state_ranges", "read_windows", "plateau_depth", "plateau_of",
@@ -427,14 +427,24 @@ def _start_one(params: Params, key, static, dyn) -> Carry:
     return drivers.start(sys, key, run)
 
 
-@eqx.filter_jit
-def _windows(params: Params, carry: Carry, j0, phi0, rate, n_chunks, static, dyn,
-             n_windows: int):
-    """``n_windows`` windows (a ``lax.scan``) of ``n_chunks`` chunks each (traced: no
-    recompilation for other lengths). Returns the carry, the next chunk index and one record
-    per window."""
-    run = traced_run(static, dyn)
-    sys0 = drivers.system_of(params, run)
+def run_window(sys0, c: Carry, j, phi0, rate, n_chunks, run: RunSpec):
+    """One window of ``n_chunks`` chunks of one pile (traceable; ``n_chunks`` may be traced):
+    before each chunk the angle of the schedule phi_j = phi0 + rate (j + 1/2) T_c (radians;
+    ``chunk_angles``), the held set settled again at it, the energy; then
+    ``drivers.advance_chunk``. The record keeps only the window's sums and end state.
+
+    Args:
+        sys0: the pile's derived constants (``drivers.system_of``; its angle is replaced).
+        c: the carry at the window's start.
+        j: the index of the window's first chunk (traced int).
+        phi0, rate: the schedule (rad; rad per time unit; may be traced).
+        n_chunks: chunks in the window.
+        run: the run settings (``traced_run``).
+    Returns:
+        (carry, next chunk index, record): ``phi`` (the mean angle, rad), ``t0``, ``t1``, the
+        displacements ``x0``, ``x1`` (N,), ``hops`` (N,), ``held_frac`` (N,), ``ke`` (mean
+        kinetic energy), and the end state ``held``, ``omega``, ``theta``, ``k``.
+    """
     dtype = default_dtype()
     T_c = run.chunk * run.dt
     integ = run.integrator
@@ -449,16 +459,28 @@ def _windows(params: Params, carry: Carry, j0, phi0, rate, n_chunks, static, dyn
         return (c, j + 1, s_phi + phi, s_held + c.st.held.astype(dtype),
                 s_ke + model.kinetic_energy(c.st.omega, sys.J))
 
+    x0, k0, t0 = sys0.displacement(c.st.theta, c.st.k), c.st.k, c.st.t
+    zero = jnp.zeros((), dtype)
+    c, j, s_phi, s_held, s_ke = jax.lax.fori_loop(
+        0, n_chunks, chunk, (c, j, zero, jnp.zeros(sys0.N, dtype), zero))
+    n = jnp.maximum(n_chunks, 1).astype(dtype)
+    rec = dict(phi=s_phi / n, t0=t0, t1=c.st.t, x0=x0, x1=sys0.displacement(c.st.theta, c.st.k),
+               hops=c.st.k - k0, held_frac=s_held / n, ke=s_ke / n, held=c.st.held,
+               omega=c.st.omega, theta=c.st.theta, k=c.st.k)
+    return c, j, rec
+
+
+@eqx.filter_jit
+def _windows(params: Params, carry: Carry, j0, phi0, rate, n_chunks, static, dyn,
+             n_windows: int):
+    """``n_windows`` windows (a ``lax.scan`` of ``run_window``) of ``n_chunks`` chunks each
+    (traced: no recompilation for other lengths). Returns the carry, the next chunk index and
+    one record per window."""
+    run = traced_run(static, dyn)
+    sys0 = drivers.system_of(params, run)
+
     def window(state, _):
-        c, j = state
-        x0, k0, t0 = sys0.displacement(c.st.theta, c.st.k), c.st.k, c.st.t
-        zero = jnp.zeros((), dtype)
-        c, j, s_phi, s_held, s_ke = jax.lax.fori_loop(
-            0, n_chunks, chunk, (c, j, zero, jnp.zeros(sys0.N, dtype), zero))
-        n = jnp.maximum(n_chunks, 1).astype(dtype)
-        rec = dict(phi=s_phi / n, t0=t0, t1=c.st.t, x0=x0, x1=sys0.displacement(c.st.theta, c.st.k),
-                   hops=c.st.k - k0, held_frac=s_held / n, ke=s_ke / n, held=c.st.held,
-                   omega=c.st.omega, theta=c.st.theta, k=c.st.k)
+        c, j, rec = run_window(sys0, *state, phi0, rate, n_chunks, run)
         return (c, j), rec
 
     (carry, j), recs = jax.lax.scan(window, (carry, j0), None, length=n_windows)

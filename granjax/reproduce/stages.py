@@ -30,11 +30,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import checkpoint, model, ramp, sharding
+from .. import checkpoint, ramp, sharding
 from ..drivers import (
     Carry,
     SimulationError,
-    advance_chunk,
     default_dtype,
     over_batch,
     raise_if_bad,
@@ -318,32 +317,9 @@ def _sweep_result(sw: dict, run: RunSpec, protocol: str) -> dict:
 # ------------------------------------------------------------------------ batched steady points
 
 def _window_one(p: Params, c: Carry, j0, phi0, rate, n_chunks, run: RunSpec):
-    """One window of ``n_chunks`` chunks of one pile: the arithmetic of ``granjax.ramp``'s
-    windows (before each chunk the angle of the schedule, the held set settled again, the
-    energy; then ``drivers.advance_chunk``), and the window's record."""
-    sys0 = system_of(p, run)
-    dtype = default_dtype()
-    T_c = run.chunk * run.dt
-    integ = run.integrator
-
-    def chunk(_, acc):
-        c, j, s_phi, s_held, s_ke = acc
-        phi = ramp.chunk_angles(phi0, rate, T_c, j.astype(dtype))
-        sys = ramp.with_angle(sys0, phi)
-        st = integ.after_angle_change(sys, c.st)
-        c = Carry(st=st, e_prev=integ.energy(sys, st), max_rise=c.max_rise, bad=c.bad)
-        c = advance_chunk(sys, c, run.chunk, run)
-        return (c, j + 1, s_phi + phi, s_held + c.st.held.astype(dtype),
-                s_ke + model.kinetic_energy(c.st.omega, sys.J))
-
-    x0, k0, t0 = sys0.displacement(c.st.theta, c.st.k), c.st.k, c.st.t
-    zero = jnp.zeros((), dtype)
-    c, j, s_phi, s_held, s_ke = jax.lax.fori_loop(
-        0, n_chunks, chunk, (c, j0, zero, jnp.zeros(sys0.N, dtype), zero))
-    n = jnp.maximum(n_chunks, 1).astype(dtype)
-    rec = dict(phi=s_phi / n, t0=t0, t1=c.st.t, x0=x0, x1=sys0.displacement(c.st.theta, c.st.k),
-               hops=c.st.k - k0, held_frac=s_held / n, ke=s_ke / n, held=c.st.held,
-               omega=c.st.omega, theta=c.st.theta, k=c.st.k)
+    """One window of ``n_chunks`` chunks of one pile (``granjax.ramp.run_window``) and its
+    record."""
+    c, _, rec = ramp.run_window(system_of(p, run), c, j0, phi0, rate, n_chunks, run)
     return c, rec
 
 
