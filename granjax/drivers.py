@@ -92,7 +92,10 @@ def integrator_of(run: RunSpec, loop_kind: str | None = None) -> AbstractIntegra
 
 def initial_state(sys: System, key, run: RunSpec, loop_kind: str | None = None) -> PileState:
     """The integrator's state at t = 0 from ``initial_arrays``."""
-    return integrator_of(run, loop_kind).init(sys, *initial_arrays(sys, key, run))
+    theta, omega, held = initial_arrays(sys, key, run)
+    # a random start holds nothing and rests on no kink: held=None, no settle loop compiled
+    return integrator_of(run, loop_kind).init(sys, theta, omega,
+                                              None if run.start == "random" else held)
 
 
 # ------------------------------------------------------------------------ chunked advance
@@ -152,7 +155,7 @@ def advance(sys: System, c: Carry, n_steps, run: RunSpec, loop_kind: str | None 
 def start(sys: System, key, run: RunSpec, loop_kind: str | None = None) -> Carry:
     """The carry of one run at t = 0."""
     integ = integrator_of(run, loop_kind)
-    st = integ.init(sys, *initial_arrays(sys, key, run))
+    st = initial_state(sys, key, run, loop_kind)
     e = integ.energy(sys, st)
     return Carry(st=st, e_prev=e, max_rise=jnp.asarray(-jnp.inf, e.dtype), bad=jnp.array(False))
 

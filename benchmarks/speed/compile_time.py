@@ -169,10 +169,11 @@ def measure(entry: str, N: int, B: int, method: str, cfg: dict) -> dict:
     elif entry == "ramp":
         base = _params(N)
         kw = dict(phi_from_deg=24.0, phi_to_deg=24.5, rate=1e-2, window=t, t_prepare=t)
-        r1 = RunSpec(dt=dt, method=method)
+        # chunks of 10 steps: a window of t_run holds whole chunks (granjax.ramp.check_ramp)
+        r1 = RunSpec(dt=dt, method=method, chunk=10)
         pv, _ = _other_values(method, t, dt)
         p2 = _params(N, **pv)
-        r2 = RunSpec(dt=0.8 * dt, method=method, seed=2, v_catch=2e-3)
+        r2 = RunSpec(dt=0.8 * dt, method=method, seed=2, v_catch=2e-3, chunk=10)
         first = lambda: _ramp.ramp(base, r1, **kw)
         again = first
         other = lambda: _ramp.ramp(p2, r2, phi_from_deg=26.0, phi_to_deg=25.5, rate=2e-2,

@@ -415,10 +415,11 @@ class FullModel(AbstractIntegrator):
             sys: the system (``make_system``).
             theta: (N,) wrapped angles, rad.
             omega: (N,) theta', rad per time unit.
-            held: (N,) bool, layers at rest in their trap.
+            held: (N,) bool, layers at rest in their trap (``None``: none).
         Returns:
             ``FullState`` at t = 0.
         """
+        held = jnp.zeros(sys.N, bool) if held is None else held  # None: a random start
         return init_state(sys, theta, omega, held, self.loop)
 
     def advance(self, sys, st, n_steps, dt):

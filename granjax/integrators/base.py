@@ -60,7 +60,9 @@ class AbstractIntegrator(eqx.Module):
             sys: the derived constants (``granjax.system.make_system``).
             theta: (N,) wrapped angles in [-phi_s, phi_s], rad.
             omega: (N,) theta', rad per time unit.
-            held: (N,) bool, layers at rest in their trap (at -phi_s, zero velocity).
+            held: (N,) bool, layers at rest in their trap (at -phi_s, zero velocity), or
+                ``None``: nothing held and no layer resting on its kink (a random start; the
+                stick-slip start then compiles no settle loop).
         Returns:
             ``PileState`` at t = 0.
         """

@@ -464,7 +464,11 @@ def init_state(sys: System, theta, omega, held, loop_kind: str = "lax") -> PileS
         sys: the derived constants.
         theta: (N,) wrapped angles in [-phi_s, phi_s], rad (its dtype is the state's).
         omega: (N,) theta', rad per time unit (set to 0 on the held layers).
-        held: (N,) bool, layers at rest in their trap.
+        held: (N,) bool, layers at rest in their trap; or ``None``: nothing held and nothing
+            to settle (a random start: no layer rests on its kink), so the state is evaluated
+            without the settle loop, which is then not compiled (the start program of a random
+            start is ~3x smaller). The numbers are those of an all-False mask: with nothing
+            held and no layer resting at -phi_s with zero velocity the settle pivots nothing.
         loop_kind: kind of the settle loop (static str, ``loops.LOOP_KINDS``).
     Returns:
         ``PileState`` at t = 0, step 0, counters 0, P, acc and react computed; the settle may
@@ -474,12 +478,18 @@ def init_state(sys: System, theta, omega, held, loop_kind: str = "lax") -> PileS
     N = sys.N
     zero = jnp.zeros((), dtype)
     izero = jnp.zeros((), jnp.int32)
+    free = held is None
+    held = jnp.zeros(N, bool) if free else held
     st = PileState(t=zero, step=izero, theta=theta, omega=jnp.where(held, 0.0, omega),
                    k=jnp.zeros(N, dtype), held=held, dissipated=zero,
                    P=jnp.zeros((N, N), dtype), acc=jnp.zeros(N, dtype), react=jnp.zeros(N, dtype),
                    fresh=jnp.zeros(N, bool), n_hops=izero, n_catches=izero, n_slips=izero,
                    n_iter=izero, stalled=izero)
-    return refresh(sys, st, loop_kind)
+    if not free:
+        return refresh(sys, st, loop_kind)
+    st = eqx.tree_at(lambda s: s.P, st, constrained_inverse(sys.K, held))
+    acc = acceleration(sys, st.P, st.theta, st.omega)  # the settle's first evaluation
+    return eqx.tree_at(lambda x: (x.acc, x.react), st, (acc, reaction(sys, acc, held)))
 
 
 def advance(sys: System, st: PileState, n_steps: int, dt, v_catch=V_CATCH, loop_kind: str = "lax",
