@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import resource
 import signal
 import subprocess
@@ -315,8 +316,14 @@ def test_ctrl_c_during_a_resumable_sweep_then_resume(tmp_path):
     if p.returncode == 0:
         pytest.skip("the sweep finished before the interrupt arrived")
     assert p.returncode == 130, err
-    assert err.strip().splitlines()[-1] == (f"granjax: interrupted; rerun the same command with "
-                                            f"--resume {ck} to continue")
+    hint = f"granjax: interrupted; rerun the same command with --resume {ck} to continue"
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert hint in lines, err
+    # after the hint at most Python warnings (a 'file:line: XWarning: ...' line and its
+    # indented source line): once in CI a JAX warning was printed after it while the
+    # interpreter shut down (its text was not kept; this message keeps it next time)
+    after = lines[lines.index(hint) + 1:]
+    assert all(re.match(r"\S+:\d+: \w*Warning: ", ln) or ln.startswith("  ") for ln in after), err
     assert "Traceback" not in err and not out
     done = subprocess.run(argv, cwd=ROOT, env=env(JAX_LOG_COMPILES="0"), text=True,
                           capture_output=True, timeout=300)
