@@ -8,7 +8,7 @@ Two kinds of entries:
 * the suite (cost, dtconv, lyapunov, workprec, stress, throughput, scaling, implicit,
   compile): they share the flags below (``--quick``: the smoke versions, ``<name>_quick.md``)
   and write ``<out>/<name>.md`` and ``.json`` (default ``docs/benchmarks``);
-* the scripts (orbit, catch_sensitivity, grad_memory, sensitivity_chaos, nilss, fdt_response,
+* the scripts (orbit, snapshot, catch_sensitivity, grad_memory, sensitivity_chaos, nilss, fdt_response,
   devices, batched): each takes its own flags (``python -m benchmarks NAME --help``), the same as
   ``python -m benchmarks.KIND.NAME``.
 """
@@ -106,6 +106,9 @@ BENCHMARKS: dict[str, Benchmark] = {
     "orbit": Benchmark(
         "benchmarks.accuracy.orbit", "accuracy",
         "one grain against its exact orbit: error and convergence order of each method"),
+    "snapshot": Benchmark(
+        "benchmarks.accuracy.snapshot", "accuracy",
+        "short-horizon arrays of every driver path, and --compare A B: a refactor keeps the numbers"),
     "catch_sensitivity": Benchmark(
         "benchmarks.accuracy.catch_sensitivity", "accuracy",
         "how the statistics depend on the catch tolerances (theta_catch, v_catch)"),

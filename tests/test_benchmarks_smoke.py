@@ -59,3 +59,20 @@ def test_stress_quick(out):
     refused = [r for r in rows if r["case"] == "dt = 1.01 x limit"]
     assert refused and refused[0]["numbers"]["error"] == "ValueError"
     assert "| case |" in (out / "stress_quick.md").read_text()
+
+
+def test_snapshot_compare_says_what_differs():
+    # the comparison of `python -m benchmarks snapshot --compare` (the runs themselves are the
+    # driver paths the other tests cover)
+    import numpy as np
+
+    from benchmarks.accuracy.snapshot import compare
+    a = dict(x=np.array([1.0, np.nan]), k=np.array([1, 2]), only_a=np.zeros(1))
+    same, lines = compare(a, dict(x=np.array([1.0, np.nan]), k=np.array([1, 2]), only_a=np.zeros(1)))
+    assert same and all(ln.endswith("identical") for ln in lines)
+    same, lines = compare(a, dict(x=np.array([1.0 + 2.0**-52, np.nan]), k=np.array([1, 2]),
+                                  only_b=np.zeros(1)))
+    assert not same
+    assert [ln for ln in lines if ln.startswith("x:")] == ["x: differs, max |a - b| = 2.22e-16"]
+    assert "only_a: only in the first" in lines and "only_b: only in the second" in lines
+    assert compare(dict(x=np.zeros(2)), dict(x=np.zeros(3)))[1] == ["x: shapes (2,) and (3,)"]
