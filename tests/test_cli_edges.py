@@ -294,8 +294,11 @@ def test_ctrl_c_during_a_resumable_sweep_then_resume(tmp_path):
     """A real SIGINT once the first checkpoint is written: exit 130 with the hint; the same
     command then finishes from the checkpoint."""
     ck = tmp_path / "ck"
+    # 4 batches of 3000 time units: ~0.8 s each on the 2-core box once compiled, so the
+    # interrupt lands inside the run (with batches of 200 it mostly came after the run had
+    # finished, and the test skipped)
     argv = [sys.executable, "-m", "granjax", "sweep", "--N", "3", "--t-transient", "0",
-            "--t-average", "400", "--dt", "0.01", "--batches", "2", "--phi-range", "20", "21",
+            "--t-average", "12000", "--dt", "0.01", "--batches", "4", "--phi-range", "20", "21",
             "1", "--no-progress", "--resume", str(ck), "--json"]
     p = subprocess.Popen(argv, cwd=ROOT, env=env(JAX_LOG_COMPILES="0"), text=True,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
