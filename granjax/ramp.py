@@ -84,8 +84,8 @@ from .progress import Progress
 from .results import RampResult
 from .system import System
 
-__all__ = ["with_angle", "chunk_angles", "start", "advance_windows", "run_window", "steady", "steady_point",
-           "ramp", "RAD_PER_DEG", "PAPER_RATE", "STATE_KEYS", "MIN_HOPS", "FLOW_LAYERS",
+__all__ = ["with_angle", "chunk_angles", "start", "advance_windows", "run_window", "steady",
+           "steady_point", "ramp", "RAD_PER_DEG", "PAPER_RATE", "STATE_KEYS", "MIN_HOPS", "FLOW_LAYERS",
            "check_ramp", "hopping", "hopping_layers", "window_states", "ramp_direction", "phi_d_of",
            "phi_stop_of", "state_ranges", "read_windows", "plateau_depth", "plateau_of",
            "CHECKPOINT_FILE"]

@@ -54,7 +54,6 @@ def vector_field(t, y, sys: System):
     return omega, acc, model.dissipation_rate(omega, sys.rho)
 
 
-
 def wrap(theta, k, phi_s):
     """Re-index theta into (-phi_s, phi_s]: theta = wrapped - 2 phi_s * hops.
 
@@ -93,7 +92,8 @@ def step(sys: System, theta, omega, k, dissipated, dt, solver=None):
         (rad per time unit), (N,) hop counts, the scalar dissipated energy (m g d).
     """
     default, term = _diffrax_parts()
-    y1, _, _, _, _ = (default if solver is None else solver).step(term, 0.0, dt, (theta, omega, dissipated), sys, None,
+    solver = default if solver is None else solver
+    y1, _, _, _, _ = solver.step(term, 0.0, dt, (theta, omega, dissipated), sys, None,
                                  made_jump=False)
     theta, omega, D = y1
     theta, k = wrap(theta, k, sys.phi_s)
@@ -129,8 +129,8 @@ def fixed_steps(st: PileState, n_steps: int, dt, one_step) -> PileState:
 
 def advance(sys: System, st: PileState, n_steps: int, dt, solver=None) -> PileState:
     """``n_steps`` naive steps of ``dt`` with the diffrax solver ``solver`` (default
-    ``None``: ``ClassicalRK4()``; ``granjax.integrators.rk4_solvers.GenericRK4()`` gives the same numbers at about
-    twice the cost, for the benchmarks).
+    ``ClassicalRK4()``; ``granjax.integrators.rk4_solvers.GenericRK4()`` gives the same numbers
+    at about twice the cost, for the benchmarks).
 
     Every layer moves: the held mask is ignored (the wrapping methods start with nothing held).
 

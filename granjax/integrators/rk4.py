@@ -25,6 +25,7 @@ RK4_B = np.array([1 / 6, 1 / 3, 1 / 3, 1 / 6])
 RK4_C = np.array([1 / 2, 1 / 2, 1.0])
 """The nodes of stages 2-4."""
 
+
 def _combine(y0, h, coeffs, ks):
     """y0 + h sum_j coeffs_j k_j over pytrees (zero coefficients skipped at trace time)."""
     terms = [(float(a), k) for a, k in zip(coeffs, ks) if a != 0.0]
@@ -33,7 +34,8 @@ def _combine(y0, h, coeffs, ks):
 
 
 def rk4_stages(f, t0, y0, k1, h):
-    """One step of the RK4 tableau (``RK4_A``, ``RK4_B``, ``RK4_C``) for y' = f(t, y) of length h, given k1 = f(t0, y0).
+    """One step of the RK4 tableau (``RK4_A``, ``RK4_B``, ``RK4_C``) for y' = f(t, y) of length
+    h, given k1 = f(t0, y0).
 
     Returns (y1, [k1, k2, k3, k4]) (stage derivatives, not multiplied by h). The stages are
     unrolled at trace time: no loop, nothing written into stage buffers.

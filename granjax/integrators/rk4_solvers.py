@@ -24,6 +24,7 @@ from typing import ClassVar
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .rk4 import RK4_A, RK4_B, RK4_C, rk4_stages
 
@@ -47,10 +48,9 @@ def _build() -> dict:
     RK4_TABLEAU = ButcherTableau(
         a_lower=RK4_A,
         b_sol=RK4_B,
-        b_error=RK4_B * 0.0,  # no embedded method: fixed steps only
+        b_error=np.zeros_like(RK4_B),  # no embedded method: fixed steps only
         c=RK4_C,
     )
-
 
     class ClassicalRK4(diffrax.AbstractSolver):
         """The classical 4th-order Runge-Kutta method (Kutta 1901), for ``diffrax.ODETerm``.
@@ -127,7 +127,6 @@ def _build() -> dict:
                 ``terms.vf(t0, y0, args)``, of the structure of y0.
             """
             return terms.vf(t0, y0, args)
-
 
     class GenericRK4(AbstractERK):
         """``RK4_TABLEAU`` through diffrax's generic explicit Runge-Kutta machinery (stages in an

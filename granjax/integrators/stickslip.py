@@ -210,6 +210,13 @@ def _catch_cluster(sys: System, st: PileState, v_catch, loop_kind: str,
                                  sys.N, loop_kind, active=active)
 
 
+def _evaluate(sys: System, s: PileState) -> PileState:
+    """theta'' and the forces on the held layers of ``s`` (its P, held set, angles and
+    velocities): the settle's evaluation."""
+    acc = acceleration(sys, s.P, s.theta, s.omega)
+    return eqx.tree_at(lambda x: (x.acc, x.react), s, (acc, reaction(sys, acc, s.held)))
+
+
 def _settle(sys: System, st: PileState, loop_kind: str, active=None) -> PileState:
     """Recompute theta'' and the held forces and settle the held set's complementarity
     problem (``heldset.settle``): release held layers whose force is outside the trap bounds,
@@ -218,9 +225,7 @@ def _settle(sys: System, st: PileState, loop_kind: str, active=None) -> PileStat
     Layers caught or held again during the current grid step (``fresh``) are not released
     before the next one: a force sitting on its bound would otherwise be caught and released
     without end at one instant."""
-    def evaluate(s):
-        acc = acceleration(sys, s.P, s.theta, s.omega)
-        return eqx.tree_at(lambda x: (x.acc, x.react), s, (acc, reaction(sys, acc, s.held)))
+    evaluate = lambda s: _evaluate(sys, s)
 
     def viol(s):
         return violation(sys, s.react, s.held & ~s.fresh), s.react > sys.upper
@@ -487,9 +492,8 @@ def init_state(sys: System, theta, omega, held, loop_kind: str = "lax") -> PileS
                    n_iter=izero, stalled=izero)
     if not free:
         return refresh(sys, st, loop_kind)
-    st = eqx.tree_at(lambda s: s.P, st, constrained_inverse(sys.K, held))
-    acc = acceleration(sys, st.P, st.theta, st.omega)  # the settle's first evaluation
-    return eqx.tree_at(lambda x: (x.acc, x.react), st, (acc, reaction(sys, acc, held)))
+    # refresh without the settle loop: its first evaluation is all it would do
+    return _evaluate(sys, eqx.tree_at(lambda s: s.P, st, constrained_inverse(sys.K, held)))
 
 
 def advance(sys: System, st: PileState, n_steps: int, dt, v_catch=V_CATCH, loop_kind: str = "lax",
