@@ -7,11 +7,13 @@ computed and thrown away). Every device then runs, on its block, the very progra
 run uses (``lax.map`` by default, see ``RunSpec.batching``): one thread per device calls it
 (``over_devices``: the devices run at the same time) and the outputs are assembled into
 arrays split over the mesh. So with the default layout a replica's numbers are bit-identical
-whatever the device count and the rest of the batch (``tests/test_sharding.py``). The price:
-one compilation per device (and block shape). One SPMD program (``shard_map``) compiles once,
-but XLA's SPMD pipeline rounds a rare event path differently from the one-device program
-(measured: a 3e-15 difference near t = 500 in 1 of 8 replicas at N = 20, then chaotic growth;
-docs/big_sweeps.md), so it is not used.
+whatever the device count and the rest of the batch (``tests/test_sharding.py``). On CPU
+devices every block runs the first device's executable from its own thread (``run_device``),
+so a block shape compiles once however many devices; other devices (GPUs) compile once each.
+One SPMD program (``shard_map``) would compile once everywhere, but XLA's SPMD pipeline
+rounds a rare event path differently from the one-device program (measured: a 3e-15
+difference near t = 500 in 1 of 8 replicas at N = 20, then chaotic growth; docs/big_sweeps.md),
+so it is not used.
 
 Devices:
 
@@ -34,8 +36,8 @@ initialised with fewer devices. See ``docs/big_sweeps.md`` (also for the multi-h
 
 How many: ``request_devices`` asks for at most ``max_cpu_devices()`` emulated CPU devices, two
 per usable core (``os.sched_getaffinity``): emulated devices share the cores (beyond one per
-core they only take turns), and each compiles its own copy of the program (measured by a
-tester: 16 emulated devices on 2 cores, 85 s compiling and 3 GB). Real devices (GPUs, or CPU
+core they only take turns; before ``run_device`` each compiled its own copy of the program:
+16 emulated devices on 2 cores, 85 s compiling and 3 GB, measured by a tester). Real devices (GPUs, or CPU
 devices the environment already set up through XLA_FLAGS) are limited only by their count.
 """
 
@@ -52,7 +54,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 __all__ = ["AXIS", "device_list", "make_mesh", "request_devices", "use_all_cores", "padded_size",
-           "pad_rows", "put", "to_host", "over_devices", "is_main_process", "usable_cores",
+           "pad_rows", "put", "to_host", "over_devices", "run_device", "is_main_process", "usable_cores",
            "max_cpu_devices", "CPU_DEVICES_PER_CORE", "DEFAULT_DEVICES"]
 
 AXIS = "runs"
@@ -153,7 +155,7 @@ def request_devices(value) -> None:
             f"devices = {n}: this machine has {cores} core{'s' if cores != 1 else ''} and "
             f"{len(devs)} visible {devs[0].platform} device{'s' if len(devs) != 1 else ''}; at "
             f"most {max_cpu_devices()} emulated CPU devices ({CPU_DEVICES_PER_CORE} per core: "
-            f"more only take turns on the cores, each compiling its own program), or the "
+            f"more only take turns on the cores), or the "
             f"{len(devs)} visible one{'s' if len(devs) != 1 else ''} (--devices all)")
     if _FLAG not in os.environ.get("XLA_FLAGS", ""):
         _ask_cpu_devices(n)
@@ -241,14 +243,44 @@ def is_main_process() -> bool:
     return jax.process_index() == 0
 
 
+def run_device(devs):
+    """Which device runs the block of each device ``d`` of ``devs``: on CPU devices of one
+    process, the first of them for every block; otherwise ``d`` itself.
+
+    Why: JAX compiles a program once per device it runs on (the device assignment is part of
+    the executable and of the persistent cache's key on CPU), but emulated CPU devices are one
+    host's cores seen through one runtime, and XLA:CPU runs a call on the calling thread, so
+    threads calling the first device's executable run at the same time as well (measured: two
+    threads on one CPU device and on two CPU devices take the same wall time). The blocks
+    then share one compilation, and every block still runs the one-device program.
+
+    Args:
+        devs: the process's devices of a mesh.
+
+    Returns:
+        callable: device -> device.
+    """
+    if devs and all(d.platform == "cpu" for d in devs):
+        first = devs[0]
+        return lambda d: first
+    return lambda d: d
+
+
+def _move(x, device):
+    """``x`` on ``device`` (no copy when it is already there)."""
+    return x if device in x.devices() else jax.device_put(x, device)
+
+
 def over_devices(fn, mesh: Mesh | None, params, xs, *shared):
     """``fn(params, xs, *shared)`` (a one-device program, e.g. a jitted batch function) on each
     device's block of the batch: leaves of ``params`` and ``xs`` are arrays placed by ``put``
     (split over the mesh, or replicated for 0-d ones), ``shared`` is copied to every device.
     The calls are made from one thread per device, so the devices run concurrently; the outputs
-    (leading run axis) are assembled into arrays split over the mesh. Every device executes the
-    same program as a one-device run (compiled once per device), so a run's numbers do not
-    depend on the device count. ``mesh=None``: a plain call."""
+    (leading run axis) are assembled into arrays split over the mesh. Every block runs the
+    same program as a one-device run, so a run's numbers do not depend on the device count; on
+    CPU devices every block runs on the first device's executable (``run_device``: one
+    compilation for all of them), elsewhere on its own device (one compilation per device).
+    ``mesh=None``: a plain call."""
     if mesh is None:
         return fn(params, xs, *shared)
     me = jax.process_index()
@@ -256,11 +288,13 @@ def over_devices(fn, mesh: Mesh | None, params, xs, *shared):
     (lp, tp), (lx, tx) = jax.tree_util.tree_flatten(params), jax.tree_util.tree_flatten(xs)
     local = lambda x: {s.device: s.data for s in x.addressable_shards}
     bp, bx = [local(x) for x in lp], [local(x) for x in lx]
+    runner = run_device(devs)
 
     def on(d):
-        return jax.tree_util.tree_flatten(
-            fn(tp.unflatten([b[d] for b in bp]), tx.unflatten([b[d] for b in bx]),
-               *jax.device_put(shared, d)))
+        r = runner(d)
+        out = fn(tp.unflatten([_move(b[d], r) for b in bp]),
+                 tx.unflatten([_move(b[d], r) for b in bx]), *jax.device_put(shared, r))
+        return jax.tree_util.tree_flatten(out if r == d else jax.device_put(out, d))
     # one thread per device: XLA:CPU runs a call on the calling thread (it releases the GIL),
     # so threads are what makes CPU devices run at the same time; on GPUs calls return at once
     if len(devs) == 1:
