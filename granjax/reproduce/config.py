@@ -83,7 +83,9 @@ def config(quick: bool, dt: float = 0.01, seed: int = 0) -> dict:
 
     Args:
         quick: a smoke test of the pipeline (small N, short averages, coarse angle steps,
-            fast ramps); False: the paper's statistics.
+            fast ramps); False: the paper's statistics. Quick mode's steady batches at N = 20
+            (the N = 20 staircase of Fig. 7, the eight parameter sets, the metastable states:
+            4 angles x 2 replicas) all have 8 piles, so they run one compiled program.
         dt: time step (time units).
         seed: random starts.
 
@@ -102,9 +104,9 @@ def config(quick: bool, dt: float = 0.01, seed: int = 0) -> dict:
             rest=dict(N=20, phi_from=36.0, phi_to=42.0, rate=2e-4, window=20),
             depth_N=dict(Ns=(10, 20, 30), phis=grid(16, 34, 3), t_transient=100,
                          t_average=200, replicas=1, batches=4),
-            sets=dict(N=20, step=2.0, t_transient=100, t_average=200, replicas=1, batches=4),
-            metastable=dict(N=20, phis=grid(2, 16, 2), t_transient=100, t_average=100,
-                            replicas=4, batches=2, ramp_from=16.0, ramp_to=2.0, rate=2e-4,
+            sets=dict(N=20, step=3.0, t_transient=100, t_average=200, replicas=1, batches=4),
+            metastable=dict(N=20, phis=grid(4, 16, 4), t_transient=100, t_average=100,
+                            replicas=2, batches=2, ramp_from=16.0, ramp_to=2.0, rate=2e-4,
                             window=20, t_prepare=200),
             full_compare=full_compare.plan(True),
         )

@@ -339,11 +339,13 @@ def _whole_chunks(run: RunSpec, duration: float) -> int:
 
 
 def _stack_params(ps: list) -> Params:
-    """One ``Params`` for a batch of piles: a leaf equal in every pile stays a scalar (shared:
-    K and K^-1 built once), the others become (C,) arrays."""
+    """One ``Params`` for a batch of piles: every leaf a (C,) array, even one equal in every
+    pile, so that every batch of C piles of a given N is one compiled program (the angles of a
+    sweep, the parameter sets of Figs. 8-10 and the metastable states alike; a shared scalar
+    leaf would make another pytree, hence another program). Each pile builds its own K from
+    its own J inside the batch, once per window."""
     leaf = lambda name: np.array([float(getattr(p, name)) for p in ps])
-    vals = {n: leaf(n) for n in ("phi", "phi_s", "rho", "J")}
-    return Params(N=ps[0].N, **{n: (v if np.any(v != v[0]) else v[0]) for n, v in vals.items()})
+    return Params(N=ps[0].N, **{n: leaf(n) for n in ("phi", "phi_s", "rho", "J")})
 
 
 def steady_points(groups: list, run: RunSpec, bar: Progress | None = None, *, devices="auto",
