@@ -88,7 +88,7 @@ __all__ = ["with_angle", "chunk_angles", "start", "advance_windows", "run_window
            "steady_point", "ramp", "RAD_PER_DEG", "PAPER_RATE", "STATE_KEYS", "MIN_HOPS", "FLOW_LAYERS",
            "check_ramp", "hopping", "hopping_layers", "window_states", "ramp_direction", "phi_d_of",
            "phi_stop_of", "state_ranges", "read_windows", "plateau_depth", "plateau_of",
-           "CHECKPOINT_FILE"]
+           "CHECKPOINT_FILE", "ramp_settings", "ramp_result", "save_state", "load_state"]
 
 RAD_PER_DEG = math.pi / 180.0
 PAPER_RATE = 1e-5
@@ -608,13 +608,18 @@ def steady_point(params: Params, run: RunSpec, bar: Progress | None = None,
     return stats
 
 
-def _save_checkpoint(path: Path, carry, j, recs, settings: dict):
+def save_state(path: Path, carry, j, recs, settings: dict):
+    """Checkpoint a ramp (one pile, or a batch: any carry pytree): the carry, the next chunk
+    index ``j`` and the window records done so far (a list of dicts of arrays), with the
+    settings that must match on resume (``granjax.checkpoint``, written atomically)."""
     arrays = checkpoint.tree_arrays(carry)
     arrays.update({f"rec_{k}": v for k, v in _stack(recs, None).items()})
     checkpoint.save(path, arrays, settings, j=j, n_recs=len(recs))
 
 
-def _load_checkpoint(path: Path, template, settings: dict):
+def load_state(path: Path, template, settings: dict):
+    """(carry, j, records) of a ``save_state`` checkpoint; ``template``: a carry of the same
+    structure. Refuses other settings (``granjax.checkpoint.load``)."""
     f = checkpoint.load(path, settings, required=("j", "n_recs"))
     carry = checkpoint.tree_from_arrays(f, template, path=path)
     n = int(f["n_recs"])
@@ -680,12 +685,9 @@ def ramp(params: Params, run: RunSpec, *, phi_from_deg: float, phi_to_deg: float
                                                  t_prepare=t_prepare)
     p0 = params.replace(phi=math.radians(phi_from_deg))
     T_c = run.chunk * run.dt
-    settings = dict(N=params.N, phi_s=float(params.phi_s), rho=float(params.rho), J=float(params.J),
-                    phi_from_deg=phi_from_deg, phi_to_deg=phi_to_deg, rate=rate_s,
-                    window_chunks=w_chunks, prepare_chunks=n_prep, replica=replica,
-                    run=dict(dt=run.dt, start=run.start, seed=run.seed, method=run.method_name,
-                             model=run.model, chunk=run.chunk, v_catch=run.v_catch,
-                             theta_catch=run.theta_catch, omega0=run.omega0))
+    settings = ramp_settings(params, run, phi_from_deg=phi_from_deg, phi_to_deg=phi_to_deg,
+                             rate=rate_s, window_chunks=w_chunks, prepare_chunks=n_prep,
+                             replica=replica)
     bar = Progress((n_prep + n_win * w_chunks) * run.chunk, label, progress)
     t_start = time.perf_counter()
     ck = Path(checkpoint) if checkpoint is not None else None
@@ -693,30 +695,49 @@ def ramp(params: Params, run: RunSpec, *, phi_from_deg: float, phi_to_deg: float
         carry = start(p0, run, replica)
         recs, j = [], 0
         if ck is not None and resume and ck.exists():
-            carry, j, recs = _load_checkpoint(ck, carry, settings)
+            carry, j, recs = load_state(ck, carry, settings)
             bar.update(j * run.chunk)
         if j < n_prep:  # preparation at the fixed angle phi_from (one window, not recorded)
             carry, j, _ = advance_windows(p0, run, carry, n_windows=1, window_chunks=n_prep - j,
                                           j0=j, bar=bar)
             if ck is not None:
-                _save_checkpoint(ck, carry, j, recs, settings)
+                save_state(ck, carry, j, recs, settings)
         phi_ramp0 = math.radians(phi_from_deg) - rate_s * n_prep * T_c  # phi(t) line through
         # phi_from at the start of the ramp, on the global chunk index
-        save = (lambda c, jj, rr: _save_checkpoint(ck, c, jj, recs + rr, settings)) if ck else None
+        save = (lambda c, jj, rr: save_state(ck, c, jj, recs + rr, settings)) if ck else None
         remaining = n_win - len(recs)
         carry, j, new = advance_windows(p0, run, carry, n_windows=remaining, window_chunks=w_chunks,
                                         phi0=phi_ramp0, rate=rate_s, j0=j, bar=bar, on_window=save)
     finally:
         bar.close()
     allrecs = recs + ([{k: v[i] for k, v in new.items()} for i in range(remaining)] if new else [])
-    R = _stack(allrecs, params.N)
+    return ramp_result(_stack(allrecs, params.N), rate=rate_s, window=w_chunks * T_c,
+                       t_prepare=n_prep * T_c, wall_s=time.perf_counter() - t_start)
+
+
+def ramp_settings(params: Params, run: RunSpec, *, phi_from_deg: float, phi_to_deg: float,
+                  rate: float, window_chunks: int, prepare_chunks: int, replica) -> dict:
+    """What a ramp's checkpoint must match on resume: the parameters, the schedule (signed
+    rate in rad per time unit, window and preparation in chunks), the replica (an int, or the
+    list of a batch) and the run's settings."""
+    return dict(N=params.N, phi_s=float(params.phi_s), rho=float(params.rho), J=float(params.J),
+                phi_from_deg=phi_from_deg, phi_to_deg=phi_to_deg, rate=rate,
+                window_chunks=window_chunks, prepare_chunks=prepare_chunks, replica=replica,
+                run=dict(dt=run.dt, start=run.start, seed=run.seed, method=run.method_name,
+                         model=run.model, chunk=run.chunk, v_catch=run.v_catch,
+                         theta_catch=run.theta_catch, omega0=run.omega0))
+
+
+def ramp_result(R: dict, *, rate: float, window: float, t_prepare: float,
+                wall_s: float) -> RampResult:
+    """A ramp's ``RampResult`` from its window records ``R`` (``run_window``'s records of one
+    pile, stacked: leading window axis), the signed rate (rad per time unit), the window and
+    preparation lengths (time units) and the wall time."""
     v = np.cumsum((R["x1"] - R["x0"]) / (R["t1"] - R["t0"])[:, None], axis=-1)
     meas = flow_measures(v)
-    t_ramp0 = n_prep * T_c
-    out = dict(phi_deg=np.degrees(R["phi"]), t=0.5 * (R["t0"] + R["t1"]) - t_ramp0, v=v,
+    out = dict(phi_deg=np.degrees(R["phi"]), t=0.5 * (R["t0"] + R["t1"]) - t_prepare, v=v,
                hops=R["hops"], held_frac=R["held_frac"], ke=R["ke"],
                theta_end=R["theta"][-1], omega_end=R["omega"][-1], held_end=R["held"][-1],
-               rate=rate_s, window=w_chunks * T_c, t_prepare=n_prep * T_c,
-               wall_s=time.perf_counter() - t_start)
+               rate=rate, window=window, t_prepare=t_prepare, wall_s=wall_s)
     out.update({k: np.asarray(val) for k, val in meas.items()})
     return RampResult(out)

@@ -53,3 +53,38 @@ def test_parameter_sets_run_together_give_each_set_its_numbers_alone(tmp_path):
         one = alone.stage(("set", name))
         for k in ("phis", "H_b", "H_b_err", "Q", "E", "v", "v_err", "hops_last", "held_snap"):
             np.testing.assert_array_equal(res[k], one[k], err_msg=f"{name} {k}")
+
+
+def test_ramp_seeds_run_together_give_each_its_ramp_alone_and_resume(tmp_path, monkeypatch):
+    """The ramps stage runs its seeds as one batch (``stages.ramp_batch``): each seed's ramp
+    equals ``ramp.ramp`` of that replica bit for bit, also after an interrupt and a resume."""
+    import pytest
+
+    import granjax
+    from granjax import ramp
+    from granjax.reproduce.stages import ramp_batch
+
+    p = granjax.Params.from_degrees(N=4)
+    run = granjax.RunSpec(dt=0.01, seed=1)
+    kw = dict(phi_from_deg=30.0, phi_to_deg=22.0, rate=2e-3, window=5.0, t_prepare=3.0)
+    alone = [ramp.ramp(p, run, replica=r, **kw) for r in (0, 1, 2)]
+    ck = tmp_path / "batch.npz"
+    real, saves = ramp.save_state, {"n": 0}
+
+    def interrupted(*a, **k):
+        real(*a, **k)
+        saves["n"] += 1
+        if saves["n"] == 3:  # the preparation and two ramp windows done
+            raise KeyboardInterrupt
+    monkeypatch.setattr(ramp, "save_state", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        ramp_batch(p, run, [0, 1, 2], checkpoint=ck, **kw)
+    monkeypatch.setattr(ramp, "save_state", real)
+    together = ramp_batch(p, run, [0, 1, 2], checkpoint=ck, resume=True, **kw)
+    assert len(alone[0]["phi_deg"]) == 14 and saves["n"] == 3
+    for r, (a, b) in enumerate(zip(alone, together)):
+        assert set(a) == set(b)
+        for k in a:
+            if k != "wall_s":
+                np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=f"{r} {k}")
+    assert not np.array_equal(alone[0]["v"], alone[1]["v"])  # (the seeds do differ)

@@ -90,7 +90,7 @@ def test_resumed_ramp_gives_the_same_numbers(tmp_path, monkeypatch):
     full = ramp.ramp(p, run, **kw)
     ck = tmp_path / "ramp.npz"
     saves = {"n": 0}
-    real = ramp._save_checkpoint
+    real = ramp.save_state
 
     def interrupted(*a, **k):
         real(*a, **k)
@@ -98,10 +98,10 @@ def test_resumed_ramp_gives_the_same_numbers(tmp_path, monkeypatch):
         if saves["n"] == 4:
             raise KeyboardInterrupt
 
-    monkeypatch.setattr(ramp, "_save_checkpoint", interrupted)
+    monkeypatch.setattr(ramp, "save_state", interrupted)
     with pytest.raises(KeyboardInterrupt):
         ramp.ramp(p, run, checkpoint=ck, **kw)
-    monkeypatch.setattr(ramp, "_save_checkpoint", real)
+    monkeypatch.setattr(ramp, "save_state", real)
     assert ck.exists()
     resumed = ramp.ramp(p, run, checkpoint=ck, resume=True, **kw)
     for k in ("phi_deg", "v", "hops", "H_b", "theta_end"):

@@ -12,7 +12,9 @@ Figs. 8-10, of every parameter set the chosen figures need) or every angle x rep
 random-start sweep in one batched call, laid out as ``RunSpec.batching`` says and split over
 every visible device (``granjax.sharding``; the CLI makes one CPU device per core). Each pile
 does the arithmetic of ``granjax.ramp.steady_point``, so its numbers are that function's.
-Ramps run through ``granjax.ramp.ramp`` (phi' in rad per time unit). A sweep is checkpointed
+Ramps run through ``granjax.ramp.ramp`` (phi' in rad per time unit), the seeds of the
+descending ramp together as one batch (``ramp_batch``, each seed's numbers those of
+``ramp.ramp``). A sweep is checkpointed
 after every batch (a staircase step: one angle of each sweep run together) and a ramp after
 every window, under ``out/.state``; with ``resume`` a stage continues from its checkpoint to
 the numbers of an uninterrupted run.
@@ -20,6 +22,7 @@ the numbers of an uninterrupted run.
 
 from __future__ import annotations
 
+import math
 import sys
 import time
 from pathlib import Path
@@ -48,7 +51,7 @@ from ..params import Params, RunSpec
 from ..progress import Progress
 from .config import SETS, set_phis, stage_name
 
-__all__ = ["Reproduction", "steady_points"]
+__all__ = ["Reproduction", "steady_points", "ramp_batch"]
 
 
 class Reproduction:
@@ -196,6 +199,23 @@ class Reproduction:
                          resume=self.resume, progress=self.progress, label=f"{label:<12}", **kw) | \
             dict(run=_run_echo_with_chunk(run), replica=kw.get("replica", 0))
 
+    def _ramps_together(self, label, N, replicas, **kw):
+        """``_ramp`` of several replicas of one schedule, run as one batch (``ramp_batch``)."""
+        run = self._run(start="random")
+        replicas = list(replicas)
+        if len(replicas) == 1:
+            return [self._ramp(label, N, "random", replica=replicas[0], **kw)]
+        p = self._params(N, kw["phi_from_deg"])
+        rate_s, w_chunks, n_prep, n_win = ramp.check_ramp(p, run, **kw)
+        bar = self._bar(label, len(replicas) * (n_prep + n_win * w_chunks) * run.chunk)
+        try:
+            res = ramp_batch(p, run, replicas, devices=self.devices, resume=self.resume,
+                             checkpoint=self._ckpt(f"{label}_batch"), bar=bar, **kw)
+        finally:
+            bar.close()
+        return [r | dict(run=_run_echo_with_chunk(run), replica=rep)
+                for r, rep in zip(res, replicas)]
+
     # -- the stages
     def _snapshot(self):
         s = self.cfg["snapshot"]
@@ -241,9 +261,8 @@ class Reproduction:
         s = self.cfg["ramps"]
         common = dict(rate=s["rate"], window=s["window"], t_prepare=s["t_prepare"])
         lo_down, lo_up = s.get("lo_down", s["lo"]), s.get("lo_up", s["lo"])
-        downs = [self._ramp("ramp_down" + (f"_r{r}" if r else ""), s["N"], "random",
-                            phi_from_deg=s["hi"], phi_to_deg=lo_down, replica=r, **common)
-                 for r in range(s.get("replicas", 1))]
+        downs = self._ramps_together("ramp_down", s["N"], range(s.get("replicas", 1)),
+                                     phi_from_deg=s["hi"], phi_to_deg=lo_down, **common)
         up = self._ramp("ramp_up", s["N"], "random", phi_from_deg=lo_up, phi_to_deg=s["hi"], **common)
         naive = {}
         for dt in s.get("naive_dts", ()):
@@ -423,6 +442,88 @@ def steady_points(groups: list, run: RunSpec, bar: Progress | None = None, *, de
                             for i in range(g * R, (g + 1) * R)]
         out.append(stats)
     return out
+
+
+def ramp_batch(params: Params, run: RunSpec, replicas, *, phi_from_deg: float,
+               phi_to_deg: float, rate: float, window: float, t_prepare: float,
+               devices="auto", checkpoint=None, resume: bool = False,
+               bar: Progress | None = None) -> list:
+    """``ramp.ramp`` of every replica in ``replicas`` at once: the same schedule for all
+    (prepared at ``phi_from_deg`` for ``t_prepare``, then ``rate`` rad per time unit to
+    ``phi_to_deg`` in windows of ``window`` time units), replica r from
+    ``fold_in(PRNGKey(seed), r)``, run as one batch laid out as ``run.batching`` says and split
+    over ``devices`` (``granjax.sharding``). Each pile does the arithmetic of ``ramp.ramp``
+    (``ramp.run_window`` per window), so its result is that function's for the same replica
+    (``tests/test_cores.py``). ``checkpoint``: a file rewritten after every window (the
+    batch's state and records); ``resume`` continues from it to the numbers of an
+    uninterrupted run.
+
+    Returns:
+        list: one ``RampResult`` per replica (``wall_s``: the batch's).
+    Raises:
+        ``SimulationError``: a pile blew up or stalled; ``ValueError``: as ``ramp.check_ramp``.
+    """
+    replicas = [int(r) for r in replicas]
+    rate_s, w_chunks, n_prep, n_win = ramp.check_ramp(
+        params, run, phi_from_deg=phi_from_deg, phi_to_deg=phi_to_deg, rate=rate,
+        window=window, t_prepare=t_prepare)
+    t_start = time.perf_counter()
+    T_c = run.chunk * run.dt
+    p0 = params.replace(phi=math.radians(phi_from_deg))
+    settings = ramp.ramp_settings(params, run, phi_from_deg=phi_from_deg,
+                                  phi_to_deg=phi_to_deg, rate=rate_s, window_chunks=w_chunks,
+                                  prepare_chunks=n_prep, replica=replicas)
+    C = len(replicas)
+    mesh = sharding.make_mesh(devices, C)
+    n_pad = sharding.padded_size(C, mesh)
+    starts = [ramp.start(p0, run, r) for r in replicas]
+    host = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *starts)
+    recs, j = [], 0
+    if checkpoint is not None and resume and Path(checkpoint).exists():
+        host, j, recs = ramp.load_state(Path(checkpoint), host, settings)
+        host = jax.tree_util.tree_map(np.asarray, host)
+        if bar is not None:
+            bar.update(C * j * run.chunk)
+    carry = sharding.put(sharding.pad_rows(host, n_pad), mesh)
+    # the preparation at phi_from (phi0 = each pile's phi, rate 0), then the ramp: the line
+    # phi0 + rate (j + 1/2) T_c through phi_from at the ramp's first chunk (as ramp.ramp)
+    phi_ramp0 = math.radians(phi_from_deg) - rate_s * n_prep * T_c
+    as_f = lambda x: jnp.asarray(x, default_dtype())
+    static, dyn = split_run(run)
+
+    def window(phi0, r, n_chunks, jj):
+        flat = sharding.put(sharding.pad_rows(jax.tree_util.tree_map(
+            as_f, _stack_params([params.replace(phi=phi0)] * C)), n_pad), mesh)
+        return sharding.over_devices(
+            lambda p, c, j_, r_, n_, d: _windows_batch(p, c, j_, r_, n_, static, d), mesh, flat,
+            carry, jnp.asarray(jj), as_f(r), jnp.asarray(n_chunks), dyn)
+
+    plan = ([(float(p0.phi), 0.0, n_prep - j, False)] if j < n_prep else []) + \
+        [(phi_ramp0, rate_s, w_chunks, True)] * (n_win - len(recs))
+    for phi0, r, n_chunks, keep in plan:
+        carry, rec = window(phi0, r, n_chunks, j)
+        jax.block_until_ready(carry.e_prev)
+        j += n_chunks
+        head = jax.tree_util.tree_map(lambda x: sharding.to_host(x)[:C],
+                                      (carry.bad, carry.st.stalled, carry.st.t))
+        rec = {k: sharding.to_host(v)[:C] for k, v in rec.items()}
+        for i in np.flatnonzero(head[0] | (head[1] > 0))[:1]:  # the first bad pile, if any
+            one = SimpleNamespace(bad=head[0][i:i + 1], st=SimpleNamespace(
+                stalled=head[1][i:i + 1], t=head[2][i:i + 1]))
+            raise_if_bad(one, 1, 1, params.replace(phi=np.float64(rec["phi"][i])), run,
+                         partial=True)
+        if keep:
+            recs.append(rec)
+        if bar is not None:
+            bar.update(C * n_chunks * run.chunk)
+        if checkpoint is not None:
+            ramp.save_state(Path(checkpoint), jax.tree_util.tree_map(
+                lambda x: sharding.to_host(x)[:C], carry), j, recs, settings)
+    R = {k: np.stack([rc[k] for rc in recs], axis=1) for k in recs[0]}  # (C, W, ...)
+    wall = time.perf_counter() - t_start
+    return [ramp.ramp_result({k: v[i] for k, v in R.items()}, rate=rate_s,
+                             window=w_chunks * T_c, t_prepare=n_prep * T_c, wall_s=wall)
+            for i in range(C)]
 
 
 # ------------------------------------------------------------------------ sweep checkpoints
