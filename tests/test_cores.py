@@ -88,3 +88,19 @@ def test_ramp_seeds_run_together_give_each_its_ramp_alone_and_resume(tmp_path, m
             if k != "wall_s":
                 np.testing.assert_array_equal(np.asarray(a[k]), np.asarray(b[k]), err_msg=f"{r} {k}")
     assert not np.array_equal(alone[0]["v"], alone[1]["v"])  # (the seeds do differ)
+
+
+def test_a_blow_up_in_a_batch_names_the_pile():
+    """A batched stage that blows up raises ``SimulationError`` naming the first bad pile's
+    angle (``stages._raise_first_bad``), never a silent NaN; a step far beyond the limit."""
+    import pytest
+
+    import granjax
+    from granjax.drivers import SimulationError
+    from granjax.reproduce.stages import steady_points
+
+    run = granjax.RunSpec(dt=3.0, t_transient=30, t_average=60, batches=1, method="naive",
+                          chunk=10)
+    groups = [(granjax.Params.from_degrees(N=4, phi=phi), None) for phi in (20.0, 30.0)]
+    with pytest.raises(SimulationError, match=r"phi = 20 deg \(replica 0\) blew up"):
+        steady_points(groups, run, devices=None)

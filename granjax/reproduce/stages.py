@@ -367,6 +367,17 @@ def _stack_params(ps: list) -> Params:
     return Params(N=ps[0].N, **{n: leaf(n) for n in ("phi", "phi_s", "rho", "J")})
 
 
+def _raise_first_bad(carry: Carry, C: int, params_of, run: RunSpec) -> None:
+    """``SimulationError`` for the first of the batch's ``C`` real piles that blew up or
+    stalled (``params_of(i)``: pile i's parameters, for the message), if any."""
+    bad, stalled, t = jax.tree_util.tree_map(lambda x: sharding.to_host(x)[:C],
+                                             (carry.bad, carry.st.stalled, carry.st.t))
+    for i in np.flatnonzero(bad | (stalled > 0))[:1]:
+        one = SimpleNamespace(bad=bad[i:i + 1], st=SimpleNamespace(stalled=stalled[i:i + 1],
+                                                                   t=t[i:i + 1]))
+        raise_if_bad(one, 1, 1, params_of(i), run, partial=True)
+
+
 def steady_points(groups: list, run: RunSpec, bar: Progress | None = None, *, devices="auto",
                   rows: int | None = None) -> list[dict]:
     """``ramp.steady_point`` of every group at once: the ``run.replicas`` replicas of every
@@ -413,12 +424,7 @@ def steady_points(groups: list, run: RunSpec, bar: Progress | None = None, *, de
             carry, jnp.asarray(j), as_f(0.0), jnp.asarray(n_chunks), dyn)
         jax.block_until_ready(carry.e_prev)
         j += n_chunks
-        head = jax.tree_util.tree_map(lambda x: sharding.to_host(x)[:C],
-                                      (carry.bad, carry.st.stalled, carry.st.t))
-        for i in np.flatnonzero(head[0] | (head[1] > 0))[:1]:  # the first bad pile, if any
-            one = SimpleNamespace(bad=head[0][i:i + 1], st=SimpleNamespace(
-                stalled=head[1][i:i + 1], t=head[2][i:i + 1]))
-            raise_if_bad(one, 1, 1, chains[i][0], run, partial=True)
+        _raise_first_bad(carry, C, lambda i: chains[i][0], run)
         if bar is not None:
             bar.update(C * n_chunks * run.chunk)
         if w > 0 or not n_tr:
@@ -504,14 +510,8 @@ def ramp_batch(params: Params, run: RunSpec, replicas, *, phi_from_deg: float,
         carry, rec = window(phi0, r, n_chunks, j)
         jax.block_until_ready(carry.e_prev)
         j += n_chunks
-        head = jax.tree_util.tree_map(lambda x: sharding.to_host(x)[:C],
-                                      (carry.bad, carry.st.stalled, carry.st.t))
         rec = {k: sharding.to_host(v)[:C] for k, v in rec.items()}
-        for i in np.flatnonzero(head[0] | (head[1] > 0))[:1]:  # the first bad pile, if any
-            one = SimpleNamespace(bad=head[0][i:i + 1], st=SimpleNamespace(
-                stalled=head[1][i:i + 1], t=head[2][i:i + 1]))
-            raise_if_bad(one, 1, 1, params.replace(phi=np.float64(rec["phi"][i])), run,
-                         partial=True)
+        _raise_first_bad(carry, C, lambda i: params.replace(phi=np.float64(rec["phi"][i])), run)
         if keep:
             recs.append(rec)
         if bar is not None:
