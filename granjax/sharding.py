@@ -49,12 +49,14 @@ import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 __all__ = ["AXIS", "device_list", "make_mesh", "request_devices", "use_all_cores", "padded_size",
-           "pad_rows", "put", "to_host", "over_devices", "run_device", "is_main_process", "usable_cores",
+           "pad_rows", "put", "to_host", "over_devices", "run_device", "rows_on_host",
+           "is_main_process", "usable_cores",
            "max_cpu_devices", "CPU_DEVICES_PER_CORE", "DEFAULT_DEVICES"]
 
 AXIS = "runs"
@@ -271,7 +273,47 @@ def _move(x, device):
     return x if device in x.devices() else jax.device_put(x, device)
 
 
-def over_devices(fn, mesh: Mesh | None, params, xs, *shared):
+def rows_on_host(mesh: Mesh | None) -> bool:
+    """Whether ``over_devices(..., rows_per_call=k)`` may cut the batch into calls of ``k``
+    rows: one process whose devices (the mesh's, or JAX's default one) are CPU devices, where
+    the rows travel through host memory for free."""
+    if jax.process_count() > 1:
+        return False
+    devs = [jax.devices()[0]] if mesh is None else list(mesh.devices.ravel())
+    return all(d.platform == "cpu" for d in devs)
+
+
+def _over_rows(fn, mesh: Mesh | None, params, xs, shared, k: int):
+    """``over_devices`` in calls of ``k`` rows (``rows_on_host``): every device's block is cut
+    into consecutive calls of ``fn`` on ``k`` rows (host slices; 0-d leaves of ``params``
+    shared), from one thread per device, and the outputs put together again."""
+    hp = jax.tree_util.tree_map(np.asarray, params)
+    hx = jax.tree_util.tree_map(np.asarray, xs)
+    n = jax.tree_util.tree_leaves(hx)[0].shape[0]
+    D = 1 if mesh is None else mesh.size
+    per = n // D
+
+    def block(i):
+        outs = []
+        for a in range(i * per, (i + 1) * per, k):
+            b = min(a + k, (i + 1) * per)
+            outs.append(fn(jax.tree_util.tree_map(lambda x: x if x.ndim == 0 else x[a:b], hp),
+                           jax.tree_util.tree_map(lambda x: x[a:b], hx), *shared))
+        return jax.tree_util.tree_map(lambda *ys: np.concatenate([np.asarray(y) for y in ys]),
+                                      *outs)
+    if mesh is None:
+        return jax.tree_util.tree_map(jnp.asarray, block(0))
+    with ThreadPoolExecutor(max_workers=D) as pool:
+        outs = list(pool.map(block, range(D)))
+    devs = list(mesh.devices.ravel())
+    sh = NamedSharding(mesh, P(AXIS))
+    leaves = [jax.make_array_from_single_device_arrays(
+        (per * D,) + ys[0].shape[1:], sh, [jax.device_put(y, d) for y, d in zip(ys, devs)])
+        for ys in zip(*[jax.tree_util.tree_leaves(o) for o in outs])]
+    return jax.tree_util.tree_structure(outs[0]).unflatten(leaves)
+
+
+def over_devices(fn, mesh: Mesh | None, params, xs, *shared, rows_per_call: int | None = None):
     """``fn(params, xs, *shared)`` (a one-device program, e.g. a jitted batch function) on each
     device's block of the batch: leaves of ``params`` and ``xs`` are arrays placed by ``put``
     (split over the mesh, or replicated for 0-d ones), ``shared`` is copied to every device.
@@ -280,7 +322,18 @@ def over_devices(fn, mesh: Mesh | None, params, xs, *shared):
     same program as a one-device run, so a run's numbers do not depend on the device count; on
     CPU devices every block runs on the first device's executable (``run_device``: one
     compilation for all of them), elsewhere on its own device (one compilation per device).
-    ``mesh=None``: a plain call."""
+    ``mesh=None``: a plain call.
+
+    ``rows_per_call=k`` (on CPU, one process: ``rows_on_host``; ignored elsewhere): each block
+    is run as consecutive calls on ``k`` rows, so one compiled program of ``k`` rows serves
+    every batch size and device count (with ``k = 1``: the program of a single pile, shared by
+    all the reproduction's batches of the same N and settings). Only for programs whose rows
+    are independent and whose arithmetic per row does not depend on the batch (the ``lax.map``
+    layout: ``RunSpec.batching``), and for long calls: each call costs host-side dispatch and
+    copies (the sweeps of ``granjax.drivers`` call once per piece of 10 chunks and were ~1.3x
+    slower with one row per call at N = 50, 2 devices, so they keep whole blocks)."""
+    if rows_per_call is not None and rows_on_host(mesh):
+        return _over_rows(fn, mesh, params, xs, shared, int(rows_per_call))
     if mesh is None:
         return fn(params, xs, *shared)
     me = jax.process_index()

@@ -367,6 +367,12 @@ def _stack_params(ps: list) -> Params:
     return Params(N=ps[0].N, **{n: leaf(n) for n in ("phi", "phi_s", "rho", "J")})
 
 
+def _rows_per_call(run: RunSpec) -> int | None:
+    """One pile per call with the ``lax.map`` layout (``sharding.over_devices``: one program of
+    one pile serves every batch of the same N and settings), the whole block under vmap."""
+    return 1 if run.batch_layout == "map" else None
+
+
 def _raise_first_bad(carry: Carry, C: int, params_of, run: RunSpec) -> None:
     """``SimulationError`` for the first of the batch's ``C`` real piles that blew up or
     stalled (``params_of(i)``: pile i's parameters, for the message), if any."""
@@ -417,11 +423,13 @@ def steady_points(groups: list, run: RunSpec, bar: Progress | None = None, *, de
     carry = sharding.put(sharding.pad_rows(carry, n_pad), mesh)
     static, dyn = split_run(run)
     as_f = lambda x: jnp.asarray(x, default_dtype())
+    per_call = _rows_per_call(run)
     recs, j = [], 0
     for w, n_chunks in enumerate(([n_tr] if n_tr else []) + [per] * B):
         carry, rec = sharding.over_devices(
             lambda p, c, jj, rr, nn, d: _windows_batch(p, c, jj, rr, nn, static, d), mesh, flat,
-            carry, jnp.asarray(j), as_f(0.0), jnp.asarray(n_chunks), dyn)
+            carry, jnp.asarray(j), as_f(0.0), jnp.asarray(n_chunks), dyn,
+            rows_per_call=per_call)
         jax.block_until_ready(carry.e_prev)
         j += n_chunks
         _raise_first_bad(carry, C, lambda i: chains[i][0], run)
@@ -502,7 +510,8 @@ def ramp_batch(params: Params, run: RunSpec, replicas, *, phi_from_deg: float,
             as_f, _stack_params([params.replace(phi=phi0)] * C)), n_pad), mesh)
         return sharding.over_devices(
             lambda p, c, j_, r_, n_, d: _windows_batch(p, c, j_, r_, n_, static, d), mesh, flat,
-            carry, jnp.asarray(jj), as_f(r), jnp.asarray(n_chunks), dyn)
+            carry, jnp.asarray(jj), as_f(r), jnp.asarray(n_chunks), dyn,
+            rows_per_call=_rows_per_call(run))
 
     plan = ([(float(p0.phi), 0.0, n_prep - j, False)] if j < n_prep else []) + \
         [(phi_ramp0, rate_s, w_chunks, True)] * (n_win - len(recs))
