@@ -84,7 +84,7 @@ from .progress import Progress
 from .results import RampResult
 from .system import System
 
-__all__ = ["with_angle", "chunk_angles", "start", "advance_windows", "run_window", "steady",
+__all__ = ["with_angle", "chunk_angles", "start", "advance_windows", "run_window", "windows_batch", "steady",
            "steady_point", "ramp", "RAD_PER_DEG", "PAPER_RATE", "STATE_KEYS", "MIN_HOPS", "FLOW_LAYERS",
            "check_ramp", "hopping", "hopping_layers", "window_states", "ramp_direction", "phi_d_of",
            "phi_stop_of", "state_ranges", "read_windows", "plateau_depth", "plateau_of",
@@ -471,20 +471,20 @@ def run_window(sys0, c: Carry, j, phi0, rate, n_chunks, run: RunSpec):
 
 
 @eqx.filter_jit
-def _windows(params: Params, carry: Carry, j0, phi0, rate, n_chunks, static, dyn,
-             n_windows: int):
-    """``n_windows`` windows (a ``lax.scan`` of ``run_window``) of ``n_chunks`` chunks each
-    (traced: no recompilation for other lengths). Returns the carry, the next chunk index and
-    one record per window."""
+def windows_batch(params: Params, carry: Carry, j0, rate, n_chunks, static, dyn):
+    """One window (``run_window``) of ``n_chunks`` chunks of every pile of a batch: the leading
+    axis of ``params``' array leaves and of ``carry``, laid out as ``RunSpec.batching`` says
+    (``drivers.over_batch``). Pile i follows the schedule phi0 + rate (j + 1/2) T_c with phi0 =
+    its ``params.phi`` (rad; rate in rad per time unit, 0 for a steady window; its ``System`` is
+    built at that angle, and ``run_window`` rebuilds the angle's fields at every chunk).
+    ``j0``, ``rate`` and ``n_chunks`` are traced: one compilation per batch shape, N and
+    settings. Returns (carry, records: leading pile axis)."""
     run = traced_run(static, dyn)
-    sys0 = drivers.system_of(params, run)
 
-    def window(state, _):
-        c, j, rec = run_window(sys0, *state, phi0, rate, n_chunks, run)
-        return (c, j), rec
-
-    (carry, j), recs = jax.lax.scan(window, (carry, j0), None, length=n_windows)
-    return carry, j, recs
+    def one(p, c):
+        c, _, rec = run_window(drivers.system_of(p, run), c, j0, p.phi, rate, n_chunks, run)
+        return c, rec
+    return drivers.over_batch(one, params, carry, run.batch_layout)
 
 
 # ------------------------------------------------------------------------ the user's edge
@@ -523,12 +523,17 @@ def advance_windows(params: Params, run: RunSpec, carry: Carry, *, n_windows: in
     dt = jnp.asarray
     recs = []
     j = int(j0)
-    tp = traced_params(params)
+    # a batch of one pile, phi = phi0: the program of the reproduction's batches (one pile per
+    # call, windows_batch), so a ramp and the steady points of the same N share it
+    tp = jax.tree_util.tree_map(lambda x: np.asarray(x, default_dtype())[None],
+                                params.replace(phi=phi0))
+    one = lambda x: np.asarray(x)[None]
     for _ in range(int(n_windows)):
-        carry, jj, r = _windows(tp, carry, dt(j), dt(phi0, default_dtype()), dt(rate, default_dtype()),
-                                dt(int(window_chunks)), static, dyn, 1)
+        carry, r = windows_batch(tp, jax.tree_util.tree_map(one, carry), dt(j),
+                                 dt(rate, default_dtype()), dt(int(window_chunks)), static, dyn)
         jax.block_until_ready(carry.e_prev)
-        j = int(jj)
+        carry = jax.tree_util.tree_map(lambda x: np.asarray(x)[0], carry)
+        j += int(window_chunks)
         raise_if_bad(carry, 1, 1, params.replace(phi=np.float64(float(r["phi"][0]))), run,
                       partial=True)
         recs.append({k: np.asarray(v)[0] for k, v in r.items()})

@@ -28,7 +28,6 @@ import time
 from pathlib import Path
 from types import SimpleNamespace
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,12 +37,9 @@ from ..drivers import (
     Carry,
     SimulationError,
     default_dtype,
-    over_batch,
     raise_if_bad,
     run_echo,
     split_run,
-    system_of,
-    traced_run,
 )
 from ..full import compare as full_compare
 from ..observables import summarize
@@ -335,23 +331,6 @@ def _sweep_result(sw: dict, run: RunSpec, protocol: str) -> dict:
 
 # ------------------------------------------------------------------------ batched steady points
 
-def _window_one(p: Params, c: Carry, j0, phi0, rate, n_chunks, run: RunSpec):
-    """One window of ``n_chunks`` chunks of one pile (``granjax.ramp.run_window``) and its
-    record."""
-    c, _, rec = ramp.run_window(system_of(p, run), c, j0, phi0, rate, n_chunks, run)
-    return c, rec
-
-
-@eqx.filter_jit
-def _windows_batch(params: Params, carry: Carry, j0, rate, n_chunks, static, dyn):
-    """One window of every pile of a batch (leading axis of ``params``' array leaves and of
-    ``carry``), laid out as ``RunSpec.batching`` says (``drivers.over_batch``); each pile at
-    its own fixed angle ``params.phi`` (``rate`` 0)."""
-    run = traced_run(static, dyn)
-    return over_batch(lambda p, c: _window_one(p, c, j0, p.phi, rate, n_chunks, run), params,
-                      carry, run.batch_layout)
-
-
 def _whole_chunks(run: RunSpec, duration: float) -> int:
     """Whole chunks of ``run.chunk * run.dt`` in ``duration`` (rounded, as ``granjax.ramp``)."""
     return int(round(duration / (run.chunk * run.dt)))
@@ -427,7 +406,7 @@ def steady_points(groups: list, run: RunSpec, bar: Progress | None = None, *, de
     recs, j = [], 0
     for w, n_chunks in enumerate(([n_tr] if n_tr else []) + [per] * B):
         carry, rec = sharding.over_devices(
-            lambda p, c, jj, rr, nn, d: _windows_batch(p, c, jj, rr, nn, static, d), mesh, flat,
+            lambda p, c, jj, rr, nn, d: ramp.windows_batch(p, c, jj, rr, nn, static, d), mesh, flat,
             carry, jnp.asarray(j), as_f(0.0), jnp.asarray(n_chunks), dyn,
             rows_per_call=per_call)
         jax.block_until_ready(carry.e_prev)
@@ -509,7 +488,7 @@ def ramp_batch(params: Params, run: RunSpec, replicas, *, phi_from_deg: float,
         flat = sharding.put(sharding.pad_rows(jax.tree_util.tree_map(
             as_f, _stack_params([params.replace(phi=phi0)] * C)), n_pad), mesh)
         return sharding.over_devices(
-            lambda p, c, j_, r_, n_, d: _windows_batch(p, c, j_, r_, n_, static, d), mesh, flat,
+            lambda p, c, j_, r_, n_, d: ramp.windows_batch(p, c, j_, r_, n_, static, d), mesh, flat,
             carry, jnp.asarray(jj), as_f(r), jnp.asarray(n_chunks), dyn,
             rows_per_call=_rows_per_call(run))
 
