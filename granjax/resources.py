@@ -25,7 +25,8 @@ without refusing. The estimate, in bytes (8 per number in float64, 4 in float32)
   needs about 5 N x N matrices (N = 40000: 60 GiB).
 * ``runs_in_flight``: runs computed at once: one per device with ``lax.map``, the whole
   (padded) batch with ``jax.vmap`` (``RunSpec.batching``).
-* ``devices``: one compilation per device (``granjax.sharding``).
+* ``devices``: one compilation per device (``granjax.sharding``; CPU devices share one since
+  ``sharding.run_device``, so on CPU this errs on the safe side).
 
 The factors were measured (``docs/cli.md``, "How the memory estimate was calibrated"): the peak
 resident memory (``VmHWM`` of ``/proc/self/status``) of a fresh process running 3 steps at
