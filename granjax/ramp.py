@@ -56,6 +56,7 @@ windows written by hand; ``read_windows`` applies them all, for ``granjax ramp``
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -518,7 +519,9 @@ def advance_windows(params: Params, run: RunSpec, carry: Carry, *, n_windows: in
     at ``j0``). One compiled call per window (progress, blow-up checks, checkpoints between
     windows). Returns (carry, next chunk index, records: numpy arrays with a leading window
     axis). ``on_window(carry, j, records_so_far)`` is called after each window."""
-    static, dyn = split_run(run)
+    # one pile in the lax.map layout whatever run.batching says: the arithmetic of the pile
+    # alone (under vmap a batch of one rounds differently for some integrators, e.g. imex)
+    static, dyn = split_run(dataclasses.replace(run, batching="map"))
     phi0 = float(params.phi) if phi0 is None else float(phi0)
     dt = jnp.asarray
     recs = []

@@ -118,3 +118,15 @@ def test_bad_ramp_input_names_the_parameter(bad, match):
     kw = dict(phi_from_deg=20.0, phi_to_deg=22.0, rate=1e-3, window=2.0, t_prepare=0.0) | bad
     with pytest.raises(ValueError, match=match):
         ramp.ramp(p, granjax.RunSpec(), **kw)
+
+
+@pytest.mark.parametrize("method", ["imex", "stickslip"])
+def test_a_one_pile_ramp_does_not_depend_on_the_batching_setting(method):
+    """``ramp.ramp`` runs one pile in the lax.map layout whatever ``RunSpec.batching`` says
+    (under vmap a batch of one rounds differently for imex), so its numbers are the pile's."""
+    p = granjax.Params.from_degrees(N=4)
+    kw = dict(phi_from_deg=30.0, phi_to_deg=27.0, rate=2e-3, window=4.0, t_prepare=2.0)
+    a, b = (ramp.ramp(p, granjax.RunSpec(dt=0.01, seed=1, method=method, batching=lay), **kw)
+            for lay in ("map", "vmap"))
+    for k in ("v", "theta_end", "omega_end", "hops"):
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
