@@ -262,10 +262,14 @@ def run_device(devs):
     Returns:
         callable: device -> device.
     """
-    if devs and all(d.platform == "cpu" for d in devs):
+    if devs and _all_cpu(devs):
         first = devs[0]
         return lambda d: first
     return lambda d: d
+
+
+def _all_cpu(devs) -> bool:
+    return all(d.platform == "cpu" for d in devs)
 
 
 def _move(x, device):
@@ -279,8 +283,7 @@ def rows_on_host(mesh: Mesh | None) -> bool:
     the rows travel through host memory for free."""
     if jax.process_count() > 1:
         return False
-    devs = [jax.devices()[0]] if mesh is None else list(mesh.devices.ravel())
-    return all(d.platform == "cpu" for d in devs)
+    return _all_cpu([jax.devices()[0]] if mesh is None else list(mesh.devices.ravel()))
 
 
 def _over_rows(fn, mesh: Mesh | None, params, xs, shared, k: int):
@@ -303,14 +306,31 @@ def _over_rows(fn, mesh: Mesh | None, params, xs, shared, k: int):
                                       *outs)
     if mesh is None:
         return jax.tree_util.tree_map(jnp.asarray, block(0))
-    with ThreadPoolExecutor(max_workers=D) as pool:
-        outs = list(pool.map(block, range(D)))
     devs = list(mesh.devices.ravel())
+    return _assemble(mesh, _in_threads(
+        lambda i: jax.tree_util.tree_flatten(jax.device_put(block(i), devs[i])), range(D)))
+
+
+def _in_threads(f, items) -> list:
+    """``[f(x) for x in items]``, one thread per item: XLA:CPU runs a call on the calling
+    thread (it releases the GIL), so threads are what makes CPU devices run at the same time;
+    on GPUs calls return at once."""
+    items = list(items)
+    if len(items) == 1:
+        return [f(items[0])]
+    with ThreadPoolExecutor(max_workers=len(items)) as pool:
+        return list(pool.map(f, items))
+
+
+def _assemble(mesh: Mesh, outs: list):
+    """One pytree of arrays split over ``mesh`` (leading run axis) from this process's
+    devices' outputs, each ``(leaves, treedef)`` already on its device, in mesh order."""
     sh = NamedSharding(mesh, P(AXIS))
-    leaves = [jax.make_array_from_single_device_arrays(
-        (per * D,) + ys[0].shape[1:], sh, [jax.device_put(y, d) for y, d in zip(ys, devs)])
-        for ys in zip(*[jax.tree_util.tree_leaves(o) for o in outs])]
-    return jax.tree_util.tree_structure(outs[0]).unflatten(leaves)
+    leaves = []
+    for i, first in enumerate(outs[0][0]):
+        shape = (first.shape[0] * mesh.size,) + first.shape[1:]
+        leaves.append(jax.make_array_from_single_device_arrays(shape, sh, [o[0][i] for o in outs]))
+    return outs[0][1].unflatten(leaves)
 
 
 def over_devices(fn, mesh: Mesh | None, params, xs, *shared, rows_per_call: int | None = None):
@@ -348,16 +368,4 @@ def over_devices(fn, mesh: Mesh | None, params, xs, *shared, rows_per_call: int 
         out = fn(tp.unflatten([_move(b[d], r) for b in bp]),
                  tx.unflatten([_move(b[d], r) for b in bx]), *jax.device_put(shared, r))
         return jax.tree_util.tree_flatten(out if r == d else jax.device_put(out, d))
-    # one thread per device: XLA:CPU runs a call on the calling thread (it releases the GIL),
-    # so threads are what makes CPU devices run at the same time; on GPUs calls return at once
-    if len(devs) == 1:
-        outs = [on(devs[0])]
-    else:
-        with ThreadPoolExecutor(max_workers=len(devs)) as pool:
-            outs = list(pool.map(on, devs))
-    sh = NamedSharding(mesh, P(AXIS))
-    leaves = []
-    for i, first in enumerate(outs[0][0]):
-        shape = (first.shape[0] * mesh.size,) + first.shape[1:]
-        leaves.append(jax.make_array_from_single_device_arrays(shape, sh, [o[0][i] for o in outs]))
-    return outs[0][1].unflatten(leaves)
+    return _assemble(mesh, _in_threads(on, devs))

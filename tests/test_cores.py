@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -58,8 +59,6 @@ def test_parameter_sets_run_together_give_each_set_its_numbers_alone(tmp_path):
 def test_ramp_seeds_run_together_give_each_its_ramp_alone_and_resume(tmp_path, monkeypatch):
     """The ramps stage runs its seeds as one batch (``stages.ramp_batch``): each seed's ramp
     equals ``ramp.ramp`` of that replica bit for bit, also after an interrupt and a resume."""
-    import pytest
-
     import granjax
     from granjax import ramp
     from granjax.reproduce.stages import ramp_batch
@@ -92,9 +91,7 @@ def test_ramp_seeds_run_together_give_each_its_ramp_alone_and_resume(tmp_path, m
 
 def test_a_blow_up_in_a_batch_names_the_pile():
     """A batched stage that blows up raises ``SimulationError`` naming the first bad pile's
-    angle (``stages._raise_first_bad``), never a silent NaN; a step far beyond the limit."""
-    import pytest
-
+    angle (``stages._batch_window``), never a silent NaN; a step far beyond the limit."""
     import granjax
     from granjax.drivers import SimulationError
     from granjax.reproduce.stages import steady_points

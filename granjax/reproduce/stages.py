@@ -201,14 +201,10 @@ class Reproduction:
         replicas = list(replicas)
         if len(replicas) == 1:
             return [self._ramp(label, N, "random", replica=replicas[0], **kw)]
-        p = self._params(N, kw["phi_from_deg"])
-        rate_s, w_chunks, n_prep, n_win = ramp.check_ramp(p, run, **kw)
-        bar = self._bar(label, len(replicas) * (n_prep + n_win * w_chunks) * run.chunk)
-        try:
-            res = ramp_batch(p, run, replicas, devices=self.devices, resume=self.resume,
-                             checkpoint=self._ckpt(f"{label}_batch"), bar=bar, **kw)
-        finally:
-            bar.close()
+        res = ramp_batch(self._params(N, kw["phi_from_deg"]), run, replicas,
+                         devices=self.devices, resume=self.resume,
+                         checkpoint=self._ckpt(f"{label}_batch"), progress=self.progress,
+                         label=f"{label:<12}", **kw)
         return [r | dict(run=_run_echo_with_chunk(run), replica=rep)
                 for r, rep in zip(res, replicas)]
 
@@ -352,15 +348,38 @@ def _rows_per_call(run: RunSpec) -> int | None:
     return 1 if run.batch_layout == "map" else None
 
 
-def _raise_first_bad(carry: Carry, C: int, params_of, run: RunSpec) -> None:
-    """``SimulationError`` for the first of the batch's ``C`` real piles that blew up or
-    stalled (``params_of(i)``: pile i's parameters, for the message), if any."""
+def _stack_rows(trees: list):
+    """Pytrees of one pile each (e.g. carries) as one pytree of (C, ...) numpy arrays."""
+    return jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *trees)
+
+
+def _batch_params(ps: list, n_pad: int, mesh):
+    """The parameters of a batch of piles (``_stack_params``) padded to ``n_pad`` rows and
+    placed on ``mesh``."""
+    flat = jax.tree_util.tree_map(lambda x: jnp.asarray(x, default_dtype()), _stack_params(ps))
+    return sharding.put(sharding.pad_rows(flat, n_pad), mesh)
+
+
+def _batch_window(flat: Params, carry: Carry, j: int, rate: float, n_chunks: int,
+                  run: RunSpec, mesh, C: int, params_of):
+    """One window (``ramp.windows_batch``) of every pile of a batch over ``mesh``, one pile
+    per call on CPU (``_rows_per_call``); raises ``SimulationError`` for the first of the
+    ``C`` real piles that blew up or stalled (``params_of(i, records)``: pile i's parameters,
+    for the message). Returns (carry, the records of the C piles as numpy)."""
+    static, dyn = split_run(run)
+    carry, rec = sharding.over_devices(
+        lambda p, c, jj, rr, nn, d: ramp.windows_batch(p, c, jj, rr, nn, static, d), mesh, flat,
+        carry, jnp.asarray(j), jnp.asarray(rate, default_dtype()), jnp.asarray(n_chunks), dyn,
+        rows_per_call=_rows_per_call(run))
+    jax.block_until_ready(carry.e_prev)
+    rec = {k: sharding.to_host(v)[:C] for k, v in rec.items()}
     bad, stalled, t = jax.tree_util.tree_map(lambda x: sharding.to_host(x)[:C],
                                              (carry.bad, carry.st.stalled, carry.st.t))
     for i in np.flatnonzero(bad | (stalled > 0))[:1]:
         one = SimpleNamespace(bad=bad[i:i + 1], st=SimpleNamespace(stalled=stalled[i:i + 1],
                                                                    t=t[i:i + 1]))
-        raise_if_bad(one, 1, 1, params_of(i), run, partial=True)
+        raise_if_bad(one, 1, 1, params_of(i, rec), run, partial=True)
+    return carry, rec
 
 
 def steady_points(groups: list, run: RunSpec, bar: Progress | None = None, *, devices="auto",
@@ -395,27 +414,17 @@ def steady_points(groups: list, run: RunSpec, bar: Progress | None = None, *, de
     mesh = sharding.make_mesh(devices, max(C, rows or 0))
     n_pad = sharding.padded_size(max(C, rows or 0), mesh)
     carries = [ramp.start(p, run, r) if c is None else c for p, r, c in chains]
-    carry = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *carries)
-    params = _stack_params([p for p, _, _ in chains])
-    flat = jax.tree_util.tree_map(lambda x: jnp.asarray(x, default_dtype()), params)
-    flat = sharding.put(sharding.pad_rows(flat, n_pad), mesh)
-    carry = sharding.put(sharding.pad_rows(carry, n_pad), mesh)
-    static, dyn = split_run(run)
-    as_f = lambda x: jnp.asarray(x, default_dtype())
-    per_call = _rows_per_call(run)
+    carry = sharding.put(sharding.pad_rows(_stack_rows(carries), n_pad), mesh)
+    flat = _batch_params([p for p, _, _ in chains], n_pad, mesh)
     recs, j = [], 0
     for w, n_chunks in enumerate(([n_tr] if n_tr else []) + [per] * B):
-        carry, rec = sharding.over_devices(
-            lambda p, c, jj, rr, nn, d: ramp.windows_batch(p, c, jj, rr, nn, static, d), mesh, flat,
-            carry, jnp.asarray(j), as_f(0.0), jnp.asarray(n_chunks), dyn,
-            rows_per_call=per_call)
-        jax.block_until_ready(carry.e_prev)
+        carry, rec = _batch_window(flat, carry, j, 0.0, n_chunks, run, mesh, C,
+                                   lambda i, rec: chains[i][0])
         j += n_chunks
-        _raise_first_bad(carry, C, lambda i: chains[i][0], run)
         if bar is not None:
             bar.update(C * n_chunks * run.chunk)
         if w > 0 or not n_tr:
-            recs.append({k: sharding.to_host(v)[:C] for k, v in rec.items()})
+            recs.append(rec)
     ends = jax.tree_util.tree_map(lambda x: sharding.to_host(x)[:C], carry)
     W_ = {k: np.stack([r[k] for r in recs], axis=1) for k in recs[0]}  # (C, B, ...)
     out = []
@@ -440,7 +449,7 @@ def steady_points(groups: list, run: RunSpec, bar: Progress | None = None, *, de
 def ramp_batch(params: Params, run: RunSpec, replicas, *, phi_from_deg: float,
                phi_to_deg: float, rate: float, window: float, t_prepare: float,
                devices="auto", checkpoint=None, resume: bool = False,
-               bar: Progress | None = None) -> list:
+               progress: bool = False, label: str = "ramps") -> list:
     """``ramp.ramp`` of every replica in ``replicas`` at once: the same schedule for all
     (prepared at ``phi_from_deg`` for ``t_prepare``, then ``rate`` rad per time unit to
     ``phi_to_deg`` in windows of ``window`` time units), replica r from
@@ -449,7 +458,7 @@ def ramp_batch(params: Params, run: RunSpec, replicas, *, phi_from_deg: float,
     (``ramp.run_window`` per window), so its result is that function's for the same replica
     (``tests/test_cores.py``). ``checkpoint``: a file rewritten after every window (the
     batch's state and records); ``resume`` continues from it to the numbers of an
-    uninterrupted run.
+    uninterrupted run. ``progress``, ``label``: a progress bar, as ``ramp.ramp``'s.
 
     Returns:
         list: one ``RampResult`` per replica (``wall_s``: the batch's).
@@ -469,44 +478,34 @@ def ramp_batch(params: Params, run: RunSpec, replicas, *, phi_from_deg: float,
     C = len(replicas)
     mesh = sharding.make_mesh(devices, C)
     n_pad = sharding.padded_size(C, mesh)
-    starts = [ramp.start(p0, run, r) for r in replicas]
-    host = jax.tree_util.tree_map(lambda *xs: np.stack([np.asarray(x) for x in xs]), *starts)
+    host = _stack_rows([ramp.start(p0, run, r) for r in replicas])
     recs, j = [], 0
     if checkpoint is not None and resume and Path(checkpoint).exists():
         host, j, recs = ramp.load_state(Path(checkpoint), host, settings)
         host = jax.tree_util.tree_map(np.asarray, host)
-        if bar is not None:
-            bar.update(C * j * run.chunk)
+    bar = Progress(C * (n_prep + n_win * w_chunks) * run.chunk, label, progress)
+    bar.update(C * j * run.chunk)
     carry = sharding.put(sharding.pad_rows(host, n_pad), mesh)
     # the preparation at phi_from (phi0 = each pile's phi, rate 0), then the ramp: the line
     # phi0 + rate (j + 1/2) T_c through phi_from at the ramp's first chunk (as ramp.ramp)
     phi_ramp0 = math.radians(phi_from_deg) - rate_s * n_prep * T_c
-    as_f = lambda x: jnp.asarray(x, default_dtype())
-    static, dyn = split_run(run)
-
-    def window(phi0, r, n_chunks, jj):
-        flat = sharding.put(sharding.pad_rows(jax.tree_util.tree_map(
-            as_f, _stack_params([params.replace(phi=phi0)] * C)), n_pad), mesh)
-        return sharding.over_devices(
-            lambda p, c, j_, r_, n_, d: ramp.windows_batch(p, c, j_, r_, n_, static, d), mesh, flat,
-            carry, jnp.asarray(jj), as_f(r), jnp.asarray(n_chunks), dyn,
-            rows_per_call=_rows_per_call(run))
-
+    flat = {phi0: _batch_params([params.replace(phi=phi0)] * C, n_pad, mesh)
+            for phi0 in (float(p0.phi), phi_ramp0)}
     plan = ([(float(p0.phi), 0.0, n_prep - j, False)] if j < n_prep else []) + \
         [(phi_ramp0, rate_s, w_chunks, True)] * (n_win - len(recs))
-    for phi0, r, n_chunks, keep in plan:
-        carry, rec = window(phi0, r, n_chunks, j)
-        jax.block_until_ready(carry.e_prev)
-        j += n_chunks
-        rec = {k: sharding.to_host(v)[:C] for k, v in rec.items()}
-        _raise_first_bad(carry, C, lambda i: params.replace(phi=np.float64(rec["phi"][i])), run)
-        if keep:
-            recs.append(rec)
-        if bar is not None:
+    try:
+        for phi0, r, n_chunks, keep in plan:
+            carry, rec = _batch_window(flat[phi0], carry, j, r, n_chunks, run, mesh, C,
+                                       lambda i, rec: params.replace(phi=np.float64(rec["phi"][i])))
+            j += n_chunks
+            if keep:
+                recs.append(rec)
             bar.update(C * n_chunks * run.chunk)
-        if checkpoint is not None:
-            ramp.save_state(Path(checkpoint), jax.tree_util.tree_map(
-                lambda x: sharding.to_host(x)[:C], carry), j, recs, settings)
+            if checkpoint is not None:
+                ramp.save_state(Path(checkpoint), jax.tree_util.tree_map(
+                    lambda x: sharding.to_host(x)[:C], carry), j, recs, settings)
+    finally:
+        bar.close()
     R = {k: np.stack([rc[k] for rc in recs], axis=1) for k in recs[0]}  # (C, W, ...)
     wall = time.perf_counter() - t_start
     return [ramp.ramp_result({k: v[i] for k, v in R.items()}, rate=rate_s,
