@@ -11,6 +11,11 @@ process loads it instead of compiling it again.
   ``GRANJAX_NO_CACHE=1`` turns it off.
 * The Python API leaves JAX's settings alone (importing granjax flips no JAX flag): call
   ``granjax.cache.enable_compilation_cache()`` once, before the first run, to turn it on.
+* With it goes the store of whole driver programs (``granjax.programs``, under
+  ``<cache dir>/programs``): JAX's cache is keyed by the lowered program, so a hit still traces
+  and lowers it (1-2 s per CLI call); the store keys the executables of the drivers' programs
+  by what fixes them, before tracing, so a second process skips all three.
+  ``GRANJAX_NO_PROGRAM_STORE=1`` turns the store off alone.
 
 Only JAX's public configuration options are used: ``jax_compilation_cache_dir``,
 ``jax_persistent_cache_min_compile_time_secs`` (0: every program is kept, since a CLI run
@@ -50,12 +55,16 @@ from pathlib import Path
 
 import jax
 
+from . import programs
+
 ENV_OFF = "GRANJAX_NO_CACHE"
 ENV_DIR = "GRANJAX_CACHE_DIR"
+PROGRAMS_SUBDIR = "programs"
+"""The subdirectory of the cache that holds ``granjax.programs``' whole programs."""
 
 _decided: list = []  # setup_cache's answer in this process, once it was given
 
-__all__ = ["ENV_OFF", "ENV_DIR", "default_cache_dir", "cache_disabled_by_env",
+__all__ = ["ENV_OFF", "ENV_DIR", "PROGRAMS_SUBDIR", "default_cache_dir", "cache_disabled_by_env",
            "add_cache_arguments", "enable_compilation_cache", "setup_cache"]
 
 
@@ -101,7 +110,9 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
     themselves). Call it before the first run: programs compiled before it are not stored. It
     sets ``jax_compilation_cache_dir``, ``jax_persistent_cache_min_compile_time_secs = 0`` and
     ``jax_persistent_cache_min_entry_size_bytes = -1`` (every program is kept); safe for
-    concurrent processes sharing ``path`` (see the module's docstring).
+    concurrent processes sharing ``path`` (see the module's docstring). It also turns on the
+    store of whole driver programs under ``path/programs`` (``granjax.programs``: a new process
+    then skips tracing and lowering them too), unless ``GRANJAX_NO_PROGRAM_STORE=1``.
 
     Args:
         path: the cache directory (created if missing); default ``default_cache_dir()``.
@@ -116,6 +127,7 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
     jax.config.update("jax_compilation_cache_dir", str(where))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
+    programs.enable(where / PROGRAMS_SUBDIR)
     return where
 
 
@@ -142,6 +154,7 @@ def setup_cache(args: argparse.Namespace | None = None) -> Path | None:
     if getattr(args, "no_cache", False) or cache_disabled_by_env():
         if jax.config.jax_compilation_cache_dir:  # a JAX_COMPILATION_CACHE_DIR of the user's
             jax.config.update("jax_enable_compilation_cache", False)
+        programs.disable()
         _decided[:] = [None]
         return None
     if _decided:  # decided earlier in this process (the CLI's main, then granjax.reproduce.run)

@@ -35,6 +35,7 @@ from . import model, resources, sharding
 from .integrators import AbstractIntegrator, events
 from .observables import summarize
 from .params import Params, RunSpec, check_real, check_type, validate_finite
+from .programs import stored_jit
 from .progress import Compiling, Progress
 from .results import Result, SweepResult
 from .system import PileState, System
@@ -276,7 +277,7 @@ def over_batch(fn, params: Params, xs, layout: str):
     return lax.map(lambda a: fn(eqx.combine(a[0], shared), a[1]), (batched, xs))
 
 
-@eqx.filter_jit
+@stored_jit
 def start_batch(params: Params, keys, static, dyn):
     run = traced_run(static, dyn)
 
@@ -285,7 +286,7 @@ def start_batch(params: Params, keys, static, dyn):
     return jax.vmap(one, in_axes=(batch_axes(params), 0))(params, keys)
 
 
-@eqx.filter_jit
+@stored_jit
 def advance_batch(params: Params, carry: Carry, n_steps, static, dyn):
     run = traced_run(static, dyn)
 
@@ -294,7 +295,7 @@ def advance_batch(params: Params, carry: Carry, n_steps, static, dyn):
     return over_batch(one, params, carry, run.batch_layout)
 
 
-@eqx.filter_jit
+@stored_jit
 def marks_batch(params: Params, carry: Carry):
     return jax.vmap(lambda p, c: model.displacement(c.st.theta, c.st.k, p.phi_s),
                     in_axes=(batch_axes(params), 0))(params, carry)

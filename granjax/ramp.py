@@ -81,6 +81,7 @@ from .drivers import (
 )
 from .observables import flow_measures, summarize
 from .params import Params, RunSpec, validate_finite
+from .programs import stored_jit
 from .progress import Progress
 from .results import RampResult
 from .system import System
@@ -421,7 +422,7 @@ def chunk_angles(phi0, rate, chunk_time, j):
 
 # ------------------------------------------------------------------------ compiled pieces
 
-@eqx.filter_jit
+@stored_jit
 def _start_one(params: Params, key, static, dyn) -> Carry:
     run = traced_run(static, dyn)
     sys = drivers.system_of(params, run)
@@ -471,7 +472,7 @@ def run_window(sys0, c: Carry, j, phi0, rate, n_chunks, run: RunSpec):
     return c, j, rec
 
 
-@eqx.filter_jit
+@stored_jit
 def windows_batch(params: Params, carry: Carry, j0, rate, n_chunks, static, dyn):
     """One window (``run_window``) of ``n_chunks`` chunks of every pile of a batch: the leading
     axis of ``params``' array leaves and of ``carry``, laid out as ``RunSpec.batching`` says

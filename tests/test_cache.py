@@ -24,14 +24,16 @@ ROOT = Path(__file__).resolve().parents[1]
 SIMULATE = ["simulate", "--N", "3", "--t-transient", "0", "--t-average", "0.05", "--dt", "0.01",
             "--batches", "5", "--no-progress", "--json"]
 
-# granjax.cli.main in a new interpreter, counting JAX's persistent-cache events
+# granjax.cli.main in a new interpreter, counting JAX's persistent-cache events and the program
+# store's hits and misses (granjax.programs)
 COUNTING = """
 import json, sys
 import jax
 counts = {}
 jax.monitoring.register_event_listener(lambda name, **kw: counts.__setitem__(name, counts.get(name, 0) + 1))
-from granjax import cli
+from granjax import cli, programs
 rc = cli.main(sys.argv[1:])
+counts.update({"store_" + k: v for k, v in programs.stats().items()})
 sys.stderr.write("CACHE-EVENTS " + json.dumps(counts) + "\\n")
 sys.exit(rc)
 """
@@ -109,21 +111,25 @@ def test_the_cli_turns_the_cache_on_unless_told_not_to(tmp_path, how):
 
 
 def test_a_second_identical_cli_process_compiles_nothing(tmp_path):
-    """After one process has run a command, every program of that command is in the cache
-    (written by it, or already there): a second identical process misses none of them and
+    """After one process has run a command, every program of that command is on disk: the
+    drivers' programs (start, advance, marks) in the program store (``granjax.programs``, whole
+    executables, so a new process neither traces nor compiles them), the small ones in JAX's
+    cache. A second identical process reads them all (no store miss, no JAX cache miss) and
     prints the same numbers. The session's shared cache is used (tests/conftest.py), so the
     first process is cheap when another test compiled the same programs already."""
     where = os.environ.get(cache.ENV_DIR) or str(tmp_path / "cache")
     first = _python(["-c", COUNTING, *SIMULATE], GRANJAX_CACHE_DIR=where)
     assert first.returncode == 0, first.stderr
-    entries = [p.name for p in Path(where).iterdir() if p.name.endswith("-cache")]
-    assert any(e.startswith("jit_advance_batch") for e in entries), entries  # the run's program
+    stored = list((Path(where) / cache.PROGRAMS_SUBDIR).glob("*.program"))
+    assert len(stored) >= 3, stored  # start, advance, marks
+    ev1 = _events(first.stderr)
+    assert ev1["store_hits"] + ev1["store_misses"] == 3, ev1
 
     second = _python(["-c", COUNTING, *SIMULATE], GRANJAX_CACHE_DIR=where)
     assert second.returncode == 0, second.stderr
     ev = _events(second.stderr)
     assert ev.get("/jax/compilation_cache/cache_misses", 0) == 0, ev
-    assert ev.get("/jax/compilation_cache/cache_hits", 0) >= 3, ev  # start, advance, marks
+    assert ev["store_hits"] == 3 and ev["store_misses"] == 0, ev  # start, advance, marks
     drop = ("wall_s", "compile_s")
     j1, j2 = json.loads(first.stdout), json.loads(second.stdout)
     assert {k: v for k, v in j1.items() if k not in drop} == \

@@ -11,7 +11,10 @@ traps, catches and slips, short enough that round-off has not grown. Paths: ``si
 (``lax.map`` and ``jax.vmap`` layouts), a slow ramp (``granjax.ramp.ramp``) and the
 reproduction's batched steady points (``granjax.reproduce.stages.steady_points``). ``--compare``
 prints, per array, ``identical`` or the largest absolute difference, and exits 1 unless all
-are bit-identical (wall times excepted). Float64; the persistent compilation cache is off.
+are bit-identical (wall times excepted). Float64; the persistent compilation cache is off,
+unless ``--cache DIR`` turns it on there (``granjax.cache.enable_compilation_cache``, with the
+store of whole programs, ``granjax.programs``): run it twice on one fresh DIR to compare the
+programs compiled through the store and those read back from it with the plain calls.
 """
 
 from __future__ import annotations
@@ -93,6 +96,8 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("out", nargs="?", help="write the snapshot here (.npz)")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"), help="compare two snapshots")
+    ap.add_argument("--cache", metavar="DIR", help="run with granjax's compilation cache and "
+                    "program store on, under DIR (default: off)")
     a = ap.parse_args(argv)
     if a.compare:
         same, lines = compare(*(dict(np.load(f)) for f in a.compare))
@@ -101,8 +106,14 @@ def main(argv=None) -> int:
         return 0 if same else 1
     if not a.out:
         ap.error("give OUT.npz, or --compare A B")
-    os.environ.setdefault("GRANJAX_NO_CACHE", "1")
+    if a.cache:
+        from granjax import cache, programs
+        cache.enable_compilation_cache(a.cache)
+    else:
+        os.environ.setdefault("GRANJAX_NO_CACHE", "1")
     snap = collect()
+    if a.cache:
+        print(f"program store: {programs.stats()}")
     np.savez(a.out, **snap)
     print(f"wrote {len(snap)} arrays to {a.out}")
     return 0

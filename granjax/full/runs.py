@@ -22,6 +22,7 @@ from ..drivers import SimulationError, initial_arrays
 from ..integrators.events import THETA_CATCH, V_CATCH
 from ..observables import summarize
 from ..params import Params, RunSpec
+from ..programs import stored_jit
 from ..provenance import jsonable
 from ..results import Result, SweepResult
 from .equations import energy_scale
@@ -130,19 +131,19 @@ def run_full_batch(params: Params, run: RunSpec, *, progress: bool | None = None
 
 # ---------------------------------------------------------------- one pile at a time
 
-@eqx.filter_jit
+@stored_jit
 def _start_one(params: Params, key, static, dyn) -> drivers.Carry:
     run = drivers.traced_run(static, dyn)
     return drivers.start(drivers.system_of(params, run), key, run)
 
 
-@eqx.filter_jit
+@stored_jit
 def _advance_one(params: Params, carry: drivers.Carry, n_steps, static, dyn) -> drivers.Carry:
     run = drivers.traced_run(static, dyn)
     return drivers.advance(drivers.system_of(params, run), carry, n_steps, run)
 
 
-@eqx.filter_jit
+@stored_jit
 def _rebase_one(params: Params, carry: drivers.Carry, static, dyn) -> drivers.Carry:
     """Continue ``carry`` at the angle of ``params``: the held set settled again under the new
     trap bounds (a held layer the new angle no longer holds slips), the energy (which depends
