@@ -23,9 +23,10 @@ batch size), ``granjax.ramp.ramp``.
 **Processes** (issue 15: what a user waits for): each entry point (``simulate`` stickslip and
 naive at N = 50, a 16-angle sweep, ``granjax simulate`` on the command line, ``granjax
 reproduce --quick``) in a new process twice, with one fresh persistent compilation cache
-(``granjax.cache``): the first process compiles (its first call: *first*; the identical call
-again in that process: *cached call*), the second finds every program on disk (*cached
-process*: its call, and the whole process with Python and the imports).
+(``granjax.cache``, with its store of whole programs, ``granjax.programs``): the first process
+compiles (its first call: *first*; the identical call again in that process: *cached call*),
+the second finds every program on disk (*cached process*: its call, and the whole process with
+Python and the imports).
 
 **Anatomy**: in a fresh process without a cache, where the first call's compile time goes, per
 compiled function: tracing (``jaxpr_trace_duration``), lowering to MLIR
@@ -53,7 +54,7 @@ import jax
 import numpy as np
 
 import granjax
-from granjax import cli
+from granjax import cli, programs
 from granjax import ramp as _ramp
 from granjax.cache import enable_compilation_cache
 from granjax.params import Params, RunSpec, dt_stability_limit
@@ -260,13 +261,16 @@ def child(spec: dict) -> dict:
         calls = []
         for _ in range(1 if spec.get("anatomy") else 2):
             events.clear()
-            before = dict(counts)
+            before, store0 = dict(counts), programs.stats()
             t0 = time.perf_counter()
             call()
             wall = time.perf_counter() - t0
+            store1 = programs.stats()
             row = dict(wall_s=wall, **_summed(events),
                        cache_hits=counts.get("cache_hits", 0) - before.get("cache_hits", 0),
-                       cache_writes=counts.get("cache_misses", 0) - before.get("cache_misses", 0))
+                       cache_writes=counts.get("cache_misses", 0) - before.get("cache_misses", 0),
+                       store_hits=store1["hits"] - store0["hits"],
+                       store_misses=store1["misses"] - store0["misses"])
             if spec.get("anatomy"):
                 by = {}
                 for name, d, fun in events:
@@ -443,25 +447,29 @@ def _processes_markdown(rows) -> list[str]:
     L = ["", "## First call, cached call, cached process", "",
          "How to read it on a shared machine: the wall times stretch with the load average (last "
          "column); a process's CPU seconds do not, and on an idle 2-core box its wall time is close "
-         "to them for what is single-threaded (imports, tracing, lowering, reading the cache). A "
-         "cached process still traces and lowers every program (no disk cache keeps jaxprs): that, "
-         "and importing JAX and granjax, is what is left to wait for. A cached process with writes "
-         "> 0 compiled something the first did not (e.g. the source changed between the two).", "",
+         "to them for what is single-threaded (imports, tracing, lowering, reading the cache). The "
+         "drivers' programs are read whole from the program store (`granjax.programs`: no "
+         "tracing, no lowering; 'store hits / misses'), the other programs (small eager ones, "
+         "the random keys) are traced and lowered again and read from JAX's cache ('hits / "
+         "writes'); what is left to wait for is that, reading the entries, and importing JAX and "
+         "granjax. A cached process with writes or store misses > 0 compiled something the first "
+         "did not (e.g. the source changed between the two).", "",
          "Each entry point in a new process, twice, with one fresh persistent compilation cache "
          "(`granjax.cache`). *first*: the first call of the first process (tracing, lowering, XLA); "
          "*cached call*: the same call again in that process; *cached process*: the call in the "
-         "second process (tracing and lowering again, the executables read from disk: 'retrieve' "
-         "is JAX's backend-compile time, which on a hit is the read), and that whole process (Python, "
+         "second process (the executables read from disk: 'retrieve' is JAX's backend-compile "
+         "time, which on a hit of its cache is the read), and that whole process (Python, "
          "imports, the call) in wall and CPU seconds. Load average: the machine's at the row's end.", "",
          "| entry | first (s) | trace / lower / XLA (s) | cached call (s) | cached process: call (s) | "
-         "trace / lower / retrieve (s) | hits / writes | process wall (s) | process CPU (s) | "
-         "first process wall / CPU (s) | load |",
-         "|---|---|---|---|---|---|---|---|---|---|---|"]
+         "trace / lower / retrieve (s) | hits / writes | store hits / misses | process wall (s) | "
+         "process CPU (s) | first process wall / CPU (s) | load |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         c1, c2, w = r["cold"]["calls"][0], r["cold"]["calls"][1], r["warm"]["calls"][0]
         L.append(f"| {r['what']} | {c1['wall_s']:.2f} | {c1['trace_s']:.2f} / {c1['lower_s']:.2f} / "
                  f"{c1['xla_s']:.2f} | {c2['wall_s']:.3f} | {w['wall_s']:.2f} | {w['trace_s']:.2f} / "
                  f"{w['lower_s']:.2f} / {w['xla_s']:.2f} | {w['cache_hits']} / {w['cache_writes']} | "
+                 f"{w.get('store_hits', 0)} / {w.get('store_misses', 0)} | "
                  f"{r['warm']['process_wall_s']:.2f} | {r['warm']['process_cpu_s']:.2f} | "
                  f"{r['cold']['process_wall_s']:.2f} / {r['cold']['process_cpu_s']:.2f} | "
                  f"{r['loadavg'][0]:.1f} |")
