@@ -56,7 +56,7 @@ from jax.experimental import serialize_executable as se
 ENV_OFF = "GRANJAX_NO_PROGRAM_STORE"
 
 __all__ = ["ENV_OFF", "enable", "disable", "forget", "store_dir", "stored_jit", "stats",
-           "disabled_by_env"]
+           "disabled_by_env", "supported"]
 
 _state = {"dir": None}
 _stats = {"hits": 0, "misses": 0, "writes": 0, "direct": 0}
@@ -79,12 +79,25 @@ def enable(path: str | os.PathLike) -> Path | None:
 
     Returns:
         The directory, or None when the environment keeps the store off."""
-    if disabled_by_env():
+    if disabled_by_env() or not supported():
         return disable()
     where = Path(path).expanduser().absolute()
     where.mkdir(parents=True, exist_ok=True)
     _state["dir"] = where
     return where
+
+
+@functools.cache
+def supported() -> bool:
+    """Whether this JAX has what the store uses (``jax.config.values``, and
+    ``serialize_executable.deserialize_and_load`` with ``execution_devices``: jax 0.10 has
+    both); without them the store stays off and every call goes to ``eqx.filter_jit``."""
+    import inspect
+    try:
+        has_devices = "execution_devices" in inspect.signature(se.deserialize_and_load).parameters
+    except (TypeError, ValueError):  # pragma: no cover
+        return False
+    return has_devices and isinstance(getattr(jax.config, "values", None), dict)
 
 
 def disable() -> None:
@@ -343,11 +356,13 @@ def stored_jit(fn):
             return jitted(*args)
         dynamic, static = eqx.partition(args, eqx.is_array)
         arrays, treedef = jax.tree_util.tree_flatten(dynamic)
-        static_repr = repr(jax.tree_util.tree_flatten(static))
-        if " at 0x" in static_repr or not _is_plain(arrays):
+        static_repr, tree_repr = repr(jax.tree_util.tree_flatten(static)), str(treedef)
+        # an address in a repr (a function, a plain object) would make a key that no later
+        # process can build: such calls are not stored
+        if " at 0x" in static_repr or " at 0x" in tree_repr or not _is_plain(arrays):
             _stats["direct"] += 1
             return jitted(*args)
-        key = _key(name, static_repr, str(treedef), arrays)
+        key = _key(name, static_repr, tree_repr, arrays)
         compiled, out_tree = _program(name, jitted, static, treedef, arrays, key)
         return jax.tree_util.tree_unflatten(out_tree, compiled(*arrays))
     call.jitted = jitted

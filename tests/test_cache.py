@@ -18,7 +18,7 @@ from pathlib import Path
 
 import pytest
 
-from granjax import cache
+from granjax import cache, programs
 
 ROOT = Path(__file__).resolve().parents[1]
 SIMULATE = ["simulate", "--N", "3", "--t-transient", "0", "--t-average", "0.05", "--dt", "0.01",
@@ -41,7 +41,7 @@ sys.exit(rc)
 
 def _env(**extra):
     e = {k: v for k, v in os.environ.items()  # the session's cache settings (conftest) dropped
-         if k not in (cache.ENV_DIR, cache.ENV_OFF, "XLA_FLAGS")
+         if k not in (cache.ENV_DIR, cache.ENV_OFF, "XLA_FLAGS", programs.ENV_OFF)
          and not k.startswith(("JAX_COMPILATION_CACHE", "JAX_PERSISTENT_CACHE"))}
     e.update(PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
              JAX_PLATFORMS=os.environ.get("JAX_PLATFORMS", "cpu"))

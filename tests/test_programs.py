@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import warnings
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,7 +25,8 @@ jax.config.update("jax_enable_x64", True)
 
 
 @pytest.fixture
-def store(tmp_path):
+def store(tmp_path, monkeypatch):
+    monkeypatch.delenv(programs.ENV_OFF, raising=False)  # the store is what these tests check
     before = programs.store_dir()
     programs.forget()
     where = programs.enable(tmp_path / "programs")
@@ -125,9 +127,18 @@ def test_a_static_without_a_stable_repr_is_not_stored(store):
     def f(x, tag):
         return x + 1.0
 
+    class WithFunction(eqx.Module):  # a static field whose repr names an address
+        x: jax.Array
+        fn: object = eqx.field(static=True)
+
+    @programs.stored_jit
+    def g(m):
+        return m.fn(m.x)
+
     s0 = programs.stats()
     np.testing.assert_allclose(f(jnp.ones(3), Opaque()), 2.0 * np.ones(3))
-    assert _delta(s0)["direct"] == 1 and not list(store.glob("*.program"))
+    np.testing.assert_allclose(g(WithFunction(jnp.ones(3), lambda v: 3.0 * v)), 3.0 * np.ones(3))
+    assert _delta(s0)["direct"] == 2 and not list(store.glob("*.program"))
 
 
 def test_a_damaged_entry_is_replaced_not_run(store):
@@ -177,18 +188,23 @@ def test_the_store_keeps_its_programs_out_of_jax_cache(store):
     assert jax.config.jax_persistent_cache_min_compile_time_secs == 0.0  # restored
 
 
-# the full model's start factorises a matrix (LAPACK's Cholesky, a custom call whose kernels
-# jaxlib sets up when it lowers one): read back in a new process, where nothing was lowered
-FULL_MODEL = """
+# a Cholesky factorisation (LAPACK, a custom call whose kernels jaxlib sets up when it lowers
+# one; the full model's start has one): read back in a new process, where nothing was lowered
+LAPACK_PROGRAM = """
 import json, sys
 import jax
+import jax.numpy as jnp
 jax.config.update("jax_enable_x64", True)
-import granjax
-from granjax import cache, full, programs
+from granjax import cache, programs
 cache.enable_compilation_cache(sys.argv[1])
-p = granjax.Params.from_degrees(N=3, phi=24.0)
-pt = full.steady_point_full(p, granjax.RunSpec(t_transient=0.1, t_average=0.1, replicas=1))
-print(json.dumps({"v_mean": [float(v) for v in pt["v_mean"]], **programs.stats()}))
+
+@programs.stored_jit
+def factor(a, shift):
+    return jnp.linalg.cholesky(a + shift * jnp.eye(a.shape[0]))
+
+a = jnp.asarray([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]])
+out = factor(a, jnp.asarray(0.25))
+print(json.dumps({"L": [[float(v) for v in row] for row in out], **programs.stats()}))
 """
 
 
@@ -201,13 +217,17 @@ def test_a_program_with_lapack_calls_runs_in_a_new_process(tmp_path):
     root = Path(__file__).resolve().parents[1]
     env = dict(os.environ, PYTHONPATH=str(root) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     env.pop("XLA_FLAGS", None)
+    env.pop(programs.ENV_OFF, None)
 
     def once():
-        p = subprocess.run([sys.executable, "-c", FULL_MODEL, str(tmp_path / "cache")], cwd=root,
+        p = subprocess.run([sys.executable, "-c", LAPACK_PROGRAM, str(tmp_path / "cache")], cwd=root,
                            env=env, text=True, capture_output=True, timeout=600)
         assert p.returncode == 0, (p.returncode, p.stderr[-2000:])  # -11: a segfault
         return json.loads(p.stdout.strip().splitlines()[-1])
     first, second = once(), once()
-    assert first["misses"] == 3 and first["writes"] == 3, first
-    assert second["hits"] == 3 and second["misses"] == 0, second
-    assert second["v_mean"] == first["v_mean"]
+    assert first["misses"] == 1 and first["writes"] == 1, first
+    assert second["hits"] == 1 and second["misses"] == 0, second
+    assert second["L"] == first["L"]
+    L = np.asarray(first["L"])
+    a = np.asarray([[4.0, 1.0, 0.5], [1.0, 3.0, 0.2], [0.5, 0.2, 2.0]]) + 0.25 * np.eye(3)
+    np.testing.assert_allclose(L @ L.T, a, rtol=1e-14)
