@@ -31,7 +31,7 @@ import numpy as np
 from jax import lax
 
 from . import checkpoint as _ckpt
-from . import model, resources, sharding
+from . import draws, model, resources, sharding
 from .integrators import AbstractIntegrator, events
 from .observables import summarize
 from .params import Params, RunSpec, check_real, check_type, validate_finite
@@ -40,8 +40,8 @@ from .progress import Compiling, Progress
 from .results import Result, SweepResult
 from .system import PileState, System
 
-__all__ = ["SimulationError", "Result", "SweepResult", "initial_state", "run_pile", "simulate", "sweep",
-           "enable_x64", "check_inputs", "check_window"]
+__all__ = ["SimulationError", "Result", "SweepResult", "initial_state", "start_inputs", "run_pile",
+           "simulate", "sweep", "enable_x64", "check_inputs", "check_window"]
 
 
 class SimulationError(RuntimeError):
@@ -70,17 +70,35 @@ def initial_arrays(sys: System, key, run: RunSpec):
     nothing can be held, so it starts at theta = -phi_s with zero velocity, free).
 
     Args:
-        sys: the pile's constants; key: a JAX PRNG key; run: the run's settings.
+        sys: the pile's constants; run: the run's settings.
+        key: a JAX PRNG key ((2,) uint32), or the key's draws made on the host, (2, N) floats
+            of the default dtype (``granjax.draws.start_draws``: U(-1, 1) and U(0, 1), the very
+            numbers ``jax.random`` draws from the key; then no hash is compiled here).
     Returns:
         (theta, omega, held): (N,) rad, (N,) rad per time unit, (N,) bool.
     """
     N, dtype = sys.N, default_dtype()
     if run.start == "random":
-        k1, k2 = jax.random.split(key)
-        theta = jax.random.uniform(k1, (N,), dtype, -1.0, 1.0) * sys.phi_s
-        omega = -run.omega0 * jax.random.uniform(k2, (N,), dtype)
+        if jnp.issubdtype(jnp.result_type(key), jnp.floating):  # draws made on the host
+            u_theta, u_omega = key[0], key[1]
+        else:
+            k1, k2 = jax.random.split(key)
+            u_theta = jax.random.uniform(k1, (N,), dtype, -1.0, 1.0)
+            u_omega = jax.random.uniform(k2, (N,), dtype)
+        theta = u_theta * sys.phi_s
+        omega = -run.omega0 * u_omega
         return theta, omega, jnp.zeros(N, bool)
     return -sys.phi_s * jnp.ones(N, dtype), jnp.zeros(N, dtype), jnp.full(N, sys.trap)
+
+
+def start_inputs(run: RunSpec, keys, N: int):
+    """What the start programs take for these (B, 2) uint32 keys (numpy): for a random start the
+    draws made on the host ((B, 2, N), ``granjax.draws.start_draws``: the numbers
+    ``jax.random`` would draw from each key, without compiling its hash), else (or when JAX's
+    PRNG is not the threefry the host reproduces) the keys themselves."""
+    if run.start == "random" and draws.matches_jax():
+        return jnp.asarray(draws.start_draws(keys, N, default_dtype()))
+    return jnp.asarray(keys, jnp.uint32)
 
 
 def integrator_of(run: RunSpec, loop_kind: str | None = None) -> AbstractIntegrator:
@@ -421,11 +439,8 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     mesh = sharding.make_mesh(devices, n)
     n_pad = sharding.padded_size(n, mesh)
     flat = batch_params(params, A, R)
-    base = jax.random.PRNGKey(run.seed)
-    # replica r's key is fold_in(seed, r), the same for every parameter set (one vectorised call:
-    # a Python loop over the replicas took minutes for 10^4 of them)
-    keys = jnp.tile(jax.vmap(lambda r: jax.random.fold_in(base, r))(jnp.arange(R, dtype=jnp.uint32)),
-                    (A, 1))
+    # replica r's key is fold_in(seed, r), the same for every parameter set
+    keys = start_inputs(run, np.tile(draws.replica_keys(run.seed, R), (A, 1)), params.N)
     n_tr = run.n_steps(run.t_transient)
     lengths = batch_lengths(run)
     total = n_tr + sum(lengths)

@@ -16,14 +16,18 @@ The driver (``granjax.drivers``), one run's chunked path and the batched program
 ``simulate`` / ``sweep``:
 
 * ``Carry``: what the driver carries per run between chunks (state, energy check, bad flag).
-* ``start(sys, key, run, loop_kind=None)``: the carry of one run at t = 0.
+* ``start(sys, key, run, loop_kind=None)``: the carry of one run at t = 0 (``key``: a PRNG key,
+  or its draws made on the host, ``start_inputs``).
 * ``advance_chunk(sys, carry, n, run, loop_kind=None)``: one chunk of ``n`` grid steps and
   its checks; ``advance(sys, carry, n_steps, run, loop_kind=None)``: ``n_steps`` in chunks.
 * ``split_run(run)`` -> ``(static, dyn)`` and ``traced_run(static, dyn)`` -> ``RunSpec``: a
   run's settings cut into what fixes the compiled code and what is traced.
 * ``batch_params(params, A, R)``, ``over_batch(fn, params, xs, layout)``,
   ``start_batch(params, keys, static, dyn)``, ``advance_batch(params, carry, n_steps, static,
-  dyn)``: the batched programs (shared compilations with ``simulate``).
+  dyn)``: the batched programs (shared compilations with ``simulate``); ``start_batch``'s keys
+  are (B, 2) PRNG keys or their draws, ``start_inputs(run, keys, N)`` (what ``run_batch``
+  passes: for a random start the draws made on the host, ``granjax.draws``, so no hash is
+  compiled).
 * ``run_batch(params, run, ...)``: a whole batched run, raw per-run arrays.
 
 The accurate stick-slip integrator (``granjax.integrators.stickslip``):
@@ -72,6 +76,7 @@ from .drivers import (
                       split_run,
                       start,
                       start_batch,
+                      start_inputs,
                       system_of,
                       traced_run,
 )
@@ -91,7 +96,7 @@ from .sharding import parse_devices
 __all__ = [
     # drivers
     "Carry", "start", "advance_chunk", "advance", "split_run", "traced_run", "batch_params",
-    "over_batch", "start_batch", "advance_batch", "run_batch",
+    "over_batch", "start_batch", "start_inputs", "advance_batch", "run_batch",
     # stick-slip, events
     "acceleration", "reaction", "violation", "iterate", "stickslip_init_state",
     "stickslip_advance", "stickslip_refresh", "rank_one", "quintic", "crossing_candidates",

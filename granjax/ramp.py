@@ -68,7 +68,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import checkpoint, drivers, model
+from . import checkpoint, draws, drivers, model
 from .drivers import (
     Carry,
     advance_chunk,
@@ -491,8 +491,6 @@ def windows_batch(params: Params, carry: Carry, j0, rate, n_chunks, static, dyn)
 
 # ------------------------------------------------------------------------ the user's edge
 
-def _key(run: RunSpec, replica: int):
-    return jax.random.fold_in(jax.random.PRNGKey(run.seed), replica)
 
 
 def _chunks(run: RunSpec, duration: float, what: str) -> int:
@@ -508,7 +506,8 @@ def start(params: Params, run: RunSpec, replica: int = 0) -> Carry:
     if np.ndim(params.phi) != 0:
         raise ValueError("ramp runs take one parameter set (scalar phi)")
     static, dyn = split_run(run)
-    return _start_one(traced_params(params), _key(run, replica), static, dyn)
+    key = draws.replica_keys(run.seed, 1, first=replica)
+    return _start_one(traced_params(params), drivers.start_inputs(run, key, params.N)[0], static, dyn)
 
 
 def advance_windows(params: Params, run: RunSpec, carry: Carry, *, n_windows: int,

@@ -22,7 +22,8 @@ PKG = ROOT / "granjax"
 LAYERS = [
     # 1. physics, closed forms and plumbing that imports no other granjax module above it
     ("physics", ["granjax.model", "granjax.exact", "granjax.observables", "granjax.system",
-                 "granjax.provenance", "granjax.progress", "granjax.cache", "granjax.programs"]),
+                 "granjax.provenance", "granjax.progress", "granjax.cache", "granjax.programs",
+                 "granjax.draws"]),
     # 2. the integrators of Eq. (7) and the pieces the full model shares
     ("integrators", ["granjax.integrators"]),
     # 3. validated parameters and run settings (RunSpec maps method names to integrators)

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import drivers, model
+from .. import draws, drivers, model
 from ..drivers import SimulationError, initial_arrays
 from ..integrators.events import THETA_CATCH, V_CATCH
 from ..observables import summarize
@@ -200,7 +200,6 @@ def steady_point_full(params: Params, run: RunSpec, *, carries: list | None = No
     tp = drivers.traced_params(params)
     scale = energy_scale(params.N)
     piece = max(run.chunk * 10, 1)
-    base = jax.random.PRNGKey(run.seed)
 
     def go(c, n):
         while n > 0:
@@ -215,8 +214,11 @@ def steady_point_full(params: Params, run: RunSpec, *, carries: list | None = No
 
     marks, hops, held_end, ends, diag = [], [], [], [], []
     for r in range(run.replicas):
-        c = (_start_one(tp, jax.random.fold_in(base, r), static, dyn) if carries is None
-             else carries[r])
+        if carries is None:
+            key = draws.replica_keys(run.seed, 1, first=r)
+            c = _start_one(tp, drivers.start_inputs(run, key, params.N)[0], static, dyn)
+        else:
+            c = carries[r]
         c = _rebase_one(tp, c, static, dyn)
         c = go(c, run.n_steps(run.t_transient))
         c = _rebase_one(tp, c, static, dyn)  # diagnostics of the averaging window only
