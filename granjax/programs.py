@@ -28,6 +28,14 @@ trace (``jax.grad``, ``jax.vmap``, ``jax.jit`` of a caller), with arrays on othe
 static part whose ``repr`` names an object's address, or when storing fails, the call goes to
 ``eqx.filter_jit`` as before.
 
+Two things a program read back needs that tracing would have done (both found by measurement,
+jax 0.10.2 on CPU): an executable that JAX's own cache loaded cannot be serialized again (the
+copy fails at dispatch: "Function ... not found"), so these programs are kept out of JAX's
+cache (its write threshold is raised while they compile) and a JAX-cache hit is never stored;
+and a custom call's kernels are set up by the lowering that emits it, so a program with
+LAPACK's (the full model's Cholesky factorisation: read back without it, the process crashed)
+has LAPACK set up before it loads, and a program with any other custom call is not stored.
+
 Concurrency: an entry is written to a temporary file and renamed into place (atomic on one file
 system), with a sha256 of its executable checked on reading; a damaged entry is warned about
 once and replaced. Threads of one process compile a program once (a lock per key). Entries are
