@@ -40,8 +40,8 @@ from .progress import Compiling, Progress
 from .results import Result, SweepResult
 from .system import PileState, System
 
-__all__ = ["SimulationError", "Result", "SweepResult", "initial_state", "start_inputs", "run_pile",
-           "simulate", "sweep", "enable_x64", "check_inputs", "check_window"]
+__all__ = ["SimulationError", "Result", "SweepResult", "initial_state", "start_inputs", "steps_static",
+           "run_pile", "simulate", "sweep", "enable_x64", "check_inputs", "check_window"]
 
 
 class SimulationError(RuntimeError):
@@ -277,6 +277,14 @@ def split_run(run: RunSpec):
     return static, (as_array(run.dt), as_array(run.omega0), integ)
 
 
+def steps_static(static):
+    """``split_run``'s static part for the programs that advance piles (advance, ramp windows,
+    the full model's steps): the start kind plays no part in them, so it is set to one value
+    and a run from rest and one from a random start share these programs (the start programs
+    keep the run's own)."""
+    return ("random",) + tuple(static[1:])
+
+
 def traced_run(static, dyn) -> RunSpec:
     """The ``RunSpec`` of ``split_run``'s parts, inside a traced function."""
     start, model_, chunk, batching = static
@@ -448,6 +456,7 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     show = progress if progress is not None else (tty and total * A * R > 2e5)
     notice = progress if progress is not None else tty  # the compile notice: any size
     static, dyn = split_run(run)
+    moving = steps_static(static)  # the static part of the stepping programs
     ck = None if checkpoint is None else Path(checkpoint) / CHECKPOINT_FILE
     settings = batch_settings(params, run, A, R, n_tr, lengths)
     saved = (_ckpt.load(ck, settings, required=("done", "e0", "n_marks"))
@@ -457,7 +466,7 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
 
     # Each device runs the one-device program on its block (sharding.over_devices).
     def advance_all(c, m):
-        return sharding.over_devices(lambda p, cc, nn, d: advance_batch(p, cc, nn, static, d),
+        return sharding.over_devices(lambda p, cc, nn, d: advance_batch(p, cc, nn, moving, d),
                                      mesh, flat, c, jnp.asarray(m), dyn)
 
     def marks_of(c):

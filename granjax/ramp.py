@@ -522,6 +522,7 @@ def advance_windows(params: Params, run: RunSpec, carry: Carry, *, n_windows: in
     # one pile in the lax.map layout whatever run.batching says: the arithmetic of the pile
     # alone (under vmap a batch of one rounds differently for some integrators, e.g. imex)
     static, dyn = split_run(dataclasses.replace(run, batching="map"))
+    static = drivers.steps_static(static)
     phi0 = float(params.phi) if phi0 is None else float(phi0)
     dt = jnp.asarray
     recs = []

@@ -197,6 +197,7 @@ def steady_point_full(params: Params, run: RunSpec, *, carries: list | None = No
     if carries is not None and len(carries) != run.replicas:
         raise ValueError(f"carries has {len(carries)} states for run.replicas = {run.replicas}")
     static, dyn = drivers.split_run(run)
+    moving = drivers.steps_static(static)  # the static part of the stepping programs
     tp = drivers.traced_params(params)
     scale = energy_scale(params.N)
     piece = max(run.chunk * 10, 1)
@@ -204,7 +205,7 @@ def steady_point_full(params: Params, run: RunSpec, *, carries: list | None = No
     def go(c, n):
         while n > 0:
             m = min(piece, n)
-            c = _advance_one(tp, c, jnp.asarray(m), static, dyn)
+            c = _advance_one(tp, c, jnp.asarray(m), moving, dyn)
             jax.block_until_ready(c.e_prev)
             if bar is not None:
                 bar.update(m)
@@ -219,9 +220,9 @@ def steady_point_full(params: Params, run: RunSpec, *, carries: list | None = No
             c = _start_one(tp, drivers.start_inputs(run, key, params.N)[0], static, dyn)
         else:
             c = carries[r]
-        c = _rebase_one(tp, c, static, dyn)
+        c = _rebase_one(tp, c, moving, dyn)
         c = go(c, run.n_steps(run.t_transient))
-        c = _rebase_one(tp, c, static, dyn)  # diagnostics of the averaging window only
+        c = _rebase_one(tp, c, moving, dyn)  # diagnostics of the averaging window only
         e0 = c.e_prev
         m = [np.asarray(model.displacement(c.st.theta, c.st.k, params.phi_s))]
         k_prev, h = np.asarray(c.st.k), []

@@ -40,6 +40,7 @@ from ..drivers import (
     raise_if_bad,
     run_echo,
     split_run,
+    steps_static,
 )
 from ..full import compare as full_compare
 from ..observables import summarize
@@ -367,8 +368,9 @@ def _batch_window(flat: Params, carry: Carry, j: int, rate: float, n_chunks: int
     ``C`` real piles that blew up or stalled (``params_of(i, records)``: pile i's parameters,
     for the message). Returns (carry, the records of the C piles as numpy)."""
     static, dyn = split_run(run)
+    moving = steps_static(static)
     carry, rec = sharding.over_devices(
-        lambda p, c, jj, rr, nn, d: ramp.windows_batch(p, c, jj, rr, nn, static, d), mesh, flat,
+        lambda p, c, jj, rr, nn, d: ramp.windows_batch(p, c, jj, rr, nn, moving, d), mesh, flat,
         carry, jnp.asarray(j), jnp.asarray(rate, default_dtype()), jnp.asarray(n_chunks), dyn,
         rows_per_call=_rows_per_call(run))
     jax.block_until_ready(carry.e_prev)
