@@ -60,37 +60,45 @@ def prng_key(seed: int) -> np.ndarray:
     return np.array([0, seed], np.uint32)
 
 
+def _hashed(keys, counters):
+    """threefry2x32 of every (B, 2) key with the counters (0, c) for c in ``counters``: the one
+    form JAX's fold_in, split and random bits use (the counter of element i is i).
+    Returns (y1, y2), each (B, len(counters))."""
+    keys = np.asarray(keys, np.uint32).reshape(-1, 2)
+    c = np.asarray(counters, np.uint32).reshape(1, -1)
+    return threefry2x32(keys[:, :1], keys[:, 1:], np.zeros_like(c), c)
+
+
+def _keys_of(keys, counters) -> np.ndarray:
+    """The new keys (B, len(counters), 2) that ``_hashed`` makes."""
+    return np.stack(_hashed(keys, counters), axis=-1)
+
+
 def fold_in(key, data: int) -> np.ndarray:
     """``jax.random.fold_in(key, data)`` for 0 <= data < 2**32."""
-    y1, y2 = threefry2x32(key[0], key[1], np.zeros(1, np.uint32), np.array([data], np.uint32))
-    return np.array([y1[0], y2[0]], np.uint32)
+    return _keys_of(key, [data])[0, 0]
 
 
 def split(key, num: int = 2) -> np.ndarray:
     """``jax.random.split(key, num)``: (num, 2) keys."""
-    y1, y2 = threefry2x32(key[0], key[1], np.zeros(num, np.uint32), np.arange(num, dtype=np.uint32))
-    return np.stack([y1, y2], axis=-1)
+    return _keys_of(key, np.arange(num))[0]
 
 
 def uniform(key, n: int, dtype, minval: float = 0.0, maxval: float = 1.0) -> np.ndarray:
     """``jax.random.uniform(key, (n,), dtype, minval, maxval)`` (float32 or float64)."""
-    return _uniform_rows(np.asarray(key, np.uint32).reshape(1, 2), n, dtype, minval, maxval)[0]
+    return _uniform_rows(key, n, dtype, minval, maxval)[0]
 
 
 def replica_keys(seed: int, replicas: int, first: int = 0) -> np.ndarray:
     """The keys fold_in(PRNGKey(seed), r) of replicas r = first .. first + replicas - 1:
     (replicas, 2)."""
-    base = prng_key(seed)
-    y1, y2 = threefry2x32(base[0], base[1], np.zeros(replicas, np.uint32),
-                          np.arange(first, first + replicas, dtype=np.uint32))
-    return np.stack([y1, y2], axis=-1)
+    return _keys_of(prng_key(seed), np.arange(first, first + replicas))[0]
 
 
 def _uniform_rows(keys, n: int, dtype, minval: float, maxval: float) -> np.ndarray:
     """``uniform`` for each of the (B, 2) keys at once: (B, n)."""
     dtype = np.dtype(dtype)
-    y1, y2 = threefry2x32(keys[:, :1], keys[:, 1:], np.zeros((1, n), np.uint32),
-                          np.arange(n, dtype=np.uint32)[None, :])
+    y1, y2 = _hashed(keys, np.arange(n))
     if dtype == np.float64:
         bits = (y1.astype(np.uint64) << np.uint64(32)) | y2.astype(np.uint64)
         mant = (bits >> np.uint64(64 - 52)) | np.array(1.0, np.float64).view(np.uint64)
@@ -113,11 +121,7 @@ def start_draws(keys, n: int, dtype) -> np.ndarray:
         n: the number of layers N.
         dtype: float32 or float64.
     """
-    keys = np.asarray(keys, np.uint32).reshape(-1, 2)
-    # split(key) for every key: counters (0, 0) and (0, 1)
-    y1, y2 = threefry2x32(keys[:, :1], keys[:, 1:], np.zeros((1, 2), np.uint32),
-                          np.arange(2, dtype=np.uint32)[None, :])
-    sub = np.stack([y1, y2], axis=-1)  # (B, 2 subkeys, 2 words)
+    sub = _keys_of(keys, np.arange(2))  # split(key) of every key: (B, 2 subkeys, 2 words)
     return np.stack([_uniform_rows(sub[:, 0], n, dtype, -1.0, 1.0),
                      _uniform_rows(sub[:, 1], n, dtype, 0.0, 1.0)], axis=1)
 

@@ -491,8 +491,6 @@ def windows_batch(params: Params, carry: Carry, j0, rate, n_chunks, static, dyn)
 
 # ------------------------------------------------------------------------ the user's edge
 
-
-
 def _chunks(run: RunSpec, duration: float, what: str) -> int:
     """Whole chunks in ``duration`` (rounded; the run echoes the actual duration)."""
     validate_finite(what, duration, 0.0, None)
