@@ -22,6 +22,7 @@ import math
 import sys as _sys
 import time
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import equinox as eqx
@@ -414,6 +415,124 @@ def check_head(c: Carry, n: int):
     return SimpleNamespace(bad=h(c.bad), st=SimpleNamespace(stalled=h(c.st.stalled), t=h(c.st.t)))
 
 
+def runs_as_piles(run: RunSpec, mesh) -> bool:
+    """Whether ``run_batch`` runs its batch as independent piles (``PileBatch``): the
+    ``lax.map`` layout, on CPU devices of one process (``sharding.rows_on_host``)."""
+    return run.batch_layout == "map" and sharding.rows_on_host(mesh)
+
+
+class BlockBatch:
+    """A batch laid out as one array per leaf, split over the mesh's devices: every device runs
+    the one-device program of its block (``sharding.over_devices``; padded to a multiple of the
+    device count, the padding dropped from what the host reads)."""
+
+    def __init__(self, flat: Params, keys, n: int, mesh, static, dyn):
+        self.n, self.mesh, self.static, self.dyn = n, mesh, static, dyn
+        self.n_pad = sharding.padded_size(n, mesh)
+        self.flat = sharding.put(sharding.pad_rows(flat, self.n_pad), mesh)
+        self.keys = sharding.put(sharding.pad_rows(keys, self.n_pad), mesh)
+        self.carry = None
+
+    def start(self) -> None:
+        self.carry = sharding.over_devices(lambda p, k, d: start_batch(p, k, self.static, d),
+                                           self.mesh, self.flat, self.keys, self.dyn)
+
+    def advance(self, m: int) -> None:
+        moving = steps_static(self.static)
+        self.carry = sharding.over_devices(lambda p, c, nn, d: advance_batch(p, c, nn, moving, d),
+                                           self.mesh, self.flat, self.carry, jnp.asarray(m),
+                                           self.dyn)
+        jax.block_until_ready(self.carry.e_prev)
+
+    def marks(self) -> np.ndarray:
+        return sharding.to_host(sharding.over_devices(marks_batch, self.mesh, self.flat,
+                                                      self.carry))[:self.n]
+
+    def host(self, part=lambda c: c):
+        """``part(carry)`` of every run, numpy with a leading (n,) axis."""
+        return host_rows(part(self.carry), self.n)
+
+    def rows_like(self):
+        """The carry's leaves as ``jax.ShapeDtypeStruct`` with a leading (n,) axis."""
+        return jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct((self.n,) + x.shape[1:], x.dtype), self.carry)
+
+    def restore(self, tree) -> None:
+        """Continue from ``tree`` (numpy leaves with a leading (n,) axis, e.g. a checkpoint)."""
+        self.carry = sharding.put(sharding.pad_rows(tree, self.n_pad), self.mesh)
+
+    def close(self) -> None:
+        pass
+
+
+class PileBatch(BlockBatch):
+    """A batch laid out as one carry per pile, each advanced by the program of a single pile,
+    called from ``workers`` threads (each takes the next pile when it is free).
+
+    For the ``lax.map`` layout on CPU (``runs_as_piles``), whose piles are independent and
+    whose arithmetic per pile does not depend on the batch: the numbers are those of the batched
+    program, bit for bit, and the programs are those of ``simulate`` of one pile, whatever the
+    batch size and the number of cores: a sweep after a simulate of the same N and settings
+    compiles nothing, nor does a sweep of another size. XLA:CPU runs a call on the calling
+    thread and releases the GIL, so the threads use the host's cores; the first call of each
+    program is made alone (it compiles once before the others wait on it)."""
+
+    def __init__(self, flat: Params, keys, n: int, workers: int, static, dyn):
+        self.n, self.static, self.dyn = n, static, dyn
+        host = jax.tree_util.tree_map(np.asarray, flat)
+        # every leaf of a pile's parameters a scalar, as in simulate's batch of one
+        self.params = [jax.tree_util.tree_map(
+            lambda x, f: f if x.ndim == 0 else jnp.asarray(x[i]), host, flat) for i in range(n)]
+        keys = np.asarray(keys)
+        self.keys = [jnp.asarray(keys[i:i + 1]) for i in range(n)]
+        self.carries = None
+        self._warm = set()
+        self._pool = (ThreadPoolExecutor(max_workers=min(workers, n))
+                      if workers > 1 and n > 1 else None)
+
+    def _each(self, what: str, f) -> list:
+        """[f(i) for every pile], all ready; the first call of ``what`` made alone. A worker
+        waits for its call to finish before it takes the next pile (the threads are what runs
+        the piles at the same time); on one thread the calls are queued without waiting."""
+        first = []
+        if what not in self._warm:
+            first = [jax.block_until_ready(f(0))]
+            self._warm.add(what)
+        todo = range(len(first), self.n)
+        if self._pool is None:
+            return jax.block_until_ready(first + [f(i) for i in todo])
+        return first + list(self._pool.map(lambda i: jax.block_until_ready(f(i)), todo))
+
+    def start(self) -> None:
+        self.carries = self._each("start", lambda i: start_batch(self.params[i], self.keys[i],
+                                                                 self.static, self.dyn))
+
+    def advance(self, m: int) -> None:
+        moving, mm = steps_static(self.static), jnp.asarray(m)
+        self.carries = self._each("advance", lambda i: advance_batch(
+            self.params[i], self.carries[i], mm, moving, self.dyn))
+
+    def marks(self) -> np.ndarray:
+        return np.concatenate(self._each(
+            "marks", lambda i: np.asarray(marks_batch(self.params[i], self.carries[i]))))
+
+    def host(self, part=lambda c: c):
+        return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]),
+                                      *[part(c) for c in self.carries])
+
+    def rows_like(self):
+        return jax.tree_util.tree_map(
+            lambda x: jax.ShapeDtypeStruct((self.n,) + x.shape[1:], x.dtype), self.carries[0])
+
+    def restore(self, tree) -> None:
+        self.carries = [jax.tree_util.tree_map(lambda x: jnp.asarray(x[i:i + 1]), tree)
+                        for i in range(self.n)]
+
+    def close(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown()
+
+
 def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, label="simulate",
               devices=sharding.DEFAULT_DEVICES, checkpoint=None):
     """Run every parameter set of a batched ``Params`` (leaves of shape (A,)) with
@@ -428,7 +547,9 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     one-device program on its block, laid out as ``run.batching`` says. A run's numbers are
     bit-identical whatever the device count and the rest of the batch (``lax.map``; ``vmap``
     as measured in ``docs/big_sweeps.md``). On CPU, several devices need
-    ``granjax.use_all_cores()`` before JAX starts (the CLI does it).
+    ``granjax.use_all_cores()`` before JAX starts (the CLI does it). On CPU in one process the
+    ``lax.map`` layout runs its piles one per call instead (``PileBatch``: the program of one
+    pile, from one thread per device), to the same numbers.
 
     ``checkpoint``: a folder. The state of every run is written to ``DIR/batch.npz`` after every
     piece of 10 chunks (atomically, ``granjax.checkpoint``) with the settings, package versions
@@ -445,7 +566,6 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     R = run.replicas
     n = A * R
     mesh = sharding.make_mesh(devices, n)
-    n_pad = sharding.padded_size(n, mesh)
     flat = batch_params(params, A, R)
     # replica r's key is fold_in(seed, r), the same for every parameter set
     keys = start_inputs(run, np.tile(draws.replica_keys(run.seed, R), (A, 1)), params.N)
@@ -456,44 +576,44 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     show = progress if progress is not None else (tty and total * A * R > 2e5)
     notice = progress if progress is not None else tty  # the compile notice: any size
     static, dyn = split_run(run)
-    moving = steps_static(static)  # the static part of the stepping programs
     ck = None if checkpoint is None else Path(checkpoint) / CHECKPOINT_FILE
     settings = batch_settings(params, run, A, R, n_tr, lengths)
     saved = (_ckpt.load(ck, settings, required=("done", "e0", "n_marks"))
              if ck is not None and ck.exists() else None)
-    flat = sharding.put(sharding.pad_rows(flat, n_pad), mesh)
-    keys = sharding.put(sharding.pad_rows(keys, n_pad), mesh)
+    if runs_as_piles(run, mesh):
+        batch = PileBatch(flat, keys, n, 1 if mesh is None else mesh.size, static, dyn)
+    else:
+        batch = BlockBatch(flat, keys, n, mesh, static, dyn)
+    try:
+        return _run(batch, params, run, A, R, n_tr, lengths, total, show, notice, label, ck,
+                    settings, saved)
+    finally:
+        batch.close()
 
-    # Each device runs the one-device program on its block (sharding.over_devices).
-    def advance_all(c, m):
-        return sharding.over_devices(lambda p, cc, nn, d: advance_batch(p, cc, nn, moving, d),
-                                     mesh, flat, c, jnp.asarray(m), dyn)
 
-    def marks_of(c):
-        return sharding.to_host(sharding.over_devices(marks_batch, mesh, flat, c))[:n]
-
+def _run(batch, params, run, A, R, n_tr, lengths, total, show, notice, label, ck, settings,
+         saved):
+    """``run_batch``'s loop over the pieces, for either layout (``BlockBatch``, ``PileBatch``)."""
+    from types import SimpleNamespace
     # Compile once (n_steps is a traced argument): time it on a zero-length advance.
     t0 = time.perf_counter()
     with Compiling(label, notice):
-        carry = sharding.over_devices(lambda p, k, d: start_batch(p, k, static, d), mesh, flat,
-                                      keys, dyn)
-        carry = advance_all(carry, 0)
-        marks_of(carry)
+        batch.start()
+        batch.advance(0)
+        batch.marks()
     compile_s = time.perf_counter() - t0
     marks, k0, done = [], None, 0
     if saved is None:
-        e0 = sharding.to_host(carry.e_prev)[:n]
+        e0 = batch.host(lambda c: c.e_prev)
     else:
-        template = jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct((n,) + x.shape[1:], x.dtype), carry)
-        carry = _ckpt.tree_from_arrays(saved, template, path=ck)
-        carry = sharding.put(sharding.pad_rows(carry, n_pad), mesh)
+        template = batch.rows_like()
+        batch.restore(_ckpt.tree_from_arrays(saved, template, path=ck))
         e0, done = saved["e0"], int(saved["done"])
         marks = [saved["marks"][:, i] for i in range(int(saved["n_marks"]))]
         k0 = saved.get("k0")
 
     def save():
-        arrays = _ckpt.tree_arrays(host_rows(carry, n))
+        arrays = _ckpt.tree_arrays(batch.host())
         arrays["e0"] = e0
         if marks:
             arrays["marks"] = np.stack(marks, axis=1)
@@ -501,6 +621,10 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
             arrays["k0"] = k0
         if sharding.is_main_process():
             _ckpt.save(ck, arrays, settings, done=done, n_marks=len(marks))
+
+    def head():
+        h = batch.host(lambda c: (c.bad, c.st.stalled, c.st.t))
+        return SimpleNamespace(bad=h[0], st=SimpleNamespace(stalled=h[1], t=h[2]))
 
     bar = Progress(total, label, show)
     if done:
@@ -513,21 +637,20 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
             end += seg
             while done < end:  # pieces counted from the segment's start (as on a resume)
                 m = min(piece, end - done)
-                carry = advance_all(carry, m)
-                jax.block_until_ready(carry.e_prev)
+                batch.advance(m)
                 done += m
                 bar.update(m)
-                raise_if_bad(check_head(carry, n), A, R, params, run, partial=True)
+                raise_if_bad(head(), A, R, params, run, partial=True)
                 if ck is not None:
                     save()
             if len(marks) == s:  # the marks are a function of the state at the boundary
-                marks.append(marks_of(carry))
+                marks.append(batch.marks())
                 if s == 0:
-                    k0 = sharding.to_host(carry.st.k)[:n]
+                    k0 = batch.host(lambda c: c.st.k)
     finally:
         bar.close()
     wall_s = time.perf_counter() - t0
-    carry = host_rows(carry, n)
+    carry = batch.host()
     raw = outputs(run, carry, e0, np.stack(marks, axis=1), k0)
     raw = {k: np.asarray(v).reshape((A, R) + np.shape(v)[1:]) for k, v in raw.items()}
     raise_if_bad(carry, A, R, params, run, partial=False)

@@ -1,0 +1,61 @@
+"""The ``lax.map`` layout on CPU runs its piles one per call (``drivers.PileBatch``): the same
+numbers as the batched program (``drivers.BlockBatch``), bit for bit, and the program of one
+pile serves every batch size, so a sweep after a simulate of the same N compiles nothing."""
+
+import jax
+import numpy as np
+import pytest
+
+import granjax
+from granjax import drivers
+
+N = 7  # an N no other test module uses: the programs below are this module's own
+
+
+def _run(phis, run, monkeypatch, piles: bool):
+    monkeypatch.setattr(drivers, "runs_as_piles", lambda run_, mesh: piles)
+    p = granjax.Params.from_degrees(N=N, phi=phis)
+    raw, _, _ = drivers.run_batch(p, run, progress=False)
+    return raw
+
+
+@pytest.mark.parametrize("start", ["random", "rest"])
+def test_piles_give_the_numbers_of_the_batched_program(monkeypatch, start):
+    run = granjax.RunSpec(t_transient=1.0, t_average=2.0, batches=2, replicas=2, start=start,
+                          batching="map", chunk=30)
+    phis = [20.0, 26.0, 45.0]
+    a = _run(phis, run, monkeypatch, piles=True)
+    b = _run(phis, run, monkeypatch, piles=False)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert np.array_equal(a[k], b[k]), k
+    events = a["n_hops"].sum() + a["n_catches"].sum() + a["n_slips"].sum()
+    assert events > 0  # the piles moved: the comparison is not only of piles at rest
+
+
+DRIVER_PROGRAMS = ("start_batch", "advance_batch", "marks_batch", "jit(flat)")
+"""How the drivers' programs are named in JAX's compile log (``jit(flat)``: compiled by the program
+store, ``granjax.programs``, when the session's cache is on)."""
+
+
+def test_a_sweep_after_a_simulate_of_the_same_N_compiles_nothing(caplog):
+    p = granjax.Params.from_degrees(N=N, phi=24.0, phi_s=38.0)
+    run = granjax.RunSpec(t_transient=0.5, t_average=0.5, batches=1)
+
+    def compiled(f):
+        caplog.clear()
+        with jax.log_compiles(True), caplog.at_level("DEBUG"):
+            out = f()
+        lines = [r.getMessage() for r in caplog.records if r.getMessage().startswith("Compiling ")]
+        return out, [ln.split(" with ")[0] for ln in lines if any(d in ln for d in DRIVER_PROGRAMS)]
+
+    one, first = compiled(lambda: granjax.simulate(p, run, progress=False))
+    assert first, "the simulate compiled none of the drivers' programs: nothing to share"
+    res, again = compiled(lambda: granjax.sweep(p, [18.0, 24.0, 30.0], run, progress=False))
+    assert not again, f"the sweep compiled {again}"
+    res5, again = compiled(lambda: granjax.sweep(p, [18.0, 20.0, 22.0, 24.0, 26.0], run,
+                                                 progress=False))
+    assert not again, f"a sweep of another size compiled {again}"
+    # and the pile at 24 deg has the same numbers alone and in either sweep
+    assert np.array_equal(res.results[1].raw["theta"], one.raw["theta"])
+    assert np.array_equal(res5.results[3].raw["theta"], one.raw["theta"])
