@@ -474,8 +474,11 @@ class PileBatch(BlockBatch):
     program, bit for bit, and the programs are those of ``simulate`` of one pile, whatever the
     batch size and the number of cores: a sweep after a simulate of the same N and settings
     compiles nothing, nor does a sweep of another size. XLA:CPU runs a call on the calling
-    thread and releases the GIL, so the threads use the host's cores; the first call of each
-    program is made alone (it compiles once before the others wait on it)."""
+    thread and releases the GIL, so the threads use the host's cores (``sharding.pile_workers``:
+    one per device, or per core on a single CPU device); the first call of each program is
+    made alone (it compiles once before the others wait on it). Inside a thread-local JAX
+    configuration context (e.g. ``with jax.enable_x64(True):``) the piles run on the calling
+    thread only (``sharding.threads_share_config``)."""
 
     def __init__(self, flat: Params, keys, n: int, workers: int, static, dyn):
         self.n, self.static, self.dyn = n, static, dyn
@@ -487,8 +490,9 @@ class PileBatch(BlockBatch):
         self.keys = [jnp.asarray(keys[i:i + 1]) for i in range(n)]
         self.carries = None
         self._warm = set()
-        self._pool = (ThreadPoolExecutor(max_workers=min(workers, n))
-                      if workers > 1 and n > 1 else None)
+        # other threads would trace under the global configuration, not this thread's
+        use = min(workers, n) if sharding.threads_share_config() else 1
+        self._pool = ThreadPoolExecutor(max_workers=use) if use > 1 else None
 
     def _each(self, what: str, f) -> list:
         """[f(i) for every pile], all ready; the first call of ``what`` made alone. A worker
@@ -581,7 +585,7 @@ def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, lab
     saved = (_ckpt.load(ck, settings, required=("done", "e0", "n_marks"))
              if ck is not None and ck.exists() else None)
     if runs_as_piles(run, mesh):
-        batch = PileBatch(flat, keys, n, 1 if mesh is None else mesh.size, static, dyn)
+        batch = PileBatch(flat, keys, n, sharding.pile_workers(devices, mesh, n), static, dyn)
     else:
         batch = BlockBatch(flat, keys, n, mesh, static, dyn)
     try:

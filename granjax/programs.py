@@ -64,6 +64,7 @@ from jax.experimental import serialize_executable as se
 ENV_OFF = "GRANJAX_NO_PROGRAM_STORE"
 
 __all__ = ["ENV_OFF", "enable", "disable", "forget", "store_dir", "stored_jit", "stats",
+           "program_config",
            "disabled_by_env", "supported"]
 
 _state = {"dir": None}
@@ -170,18 +171,28 @@ def _versions() -> str:
     return "\n".join(out)
 
 
-_env_last: list = [None, None]  # (jax.config.values, its string) of the last call
+_env_last: list = [None, None]  # (program_config(), its string) of the last call
+
+_NOT_IN_PROGRAMS = ("jax_persistent_cache", "jax_compilation_cache", "jax_log_compiles",
+                    "jax_explain_cache_misses", "jax_logging_level", "jax_debug_log_modules")
+"""Prefixes of the ``jax.config`` options that change no program: the persistent cache's own
+settings (``_compile`` raises one) and the logging ones."""
+
+
+def program_config() -> dict:
+    """The ``jax.config`` values that can change a compiled program (every option but those of
+    ``_NOT_IN_PROGRAMS``), as this thread sees them: a configuration context (``with
+    jax.enable_x64(True):``) is thread-local."""
+    return {k: v for k, v in jax.config.values.items() if not k.startswith(_NOT_IN_PROGRAMS)}
 
 
 def _environment() -> str:
     """What may change within a process: JAX's configuration, XLA_FLAGS, the devices. Written
     out again only when the configuration changed since the last call (a call of a stored
     program costs ~0.1 ms more than the plain one, not 0.3: measured)."""
-    values = jax.config.values
+    values = program_config()
     if values != _env_last[0]:
-        # the persistent cache's own settings change no program (and ``_compile`` raises one)
-        config = repr(sorted((k, repr(v)) for k, v in values.items()
-                             if not k.startswith(("jax_persistent_cache", "jax_compilation_cache"))))
+        config = repr(sorted((k, repr(v)) for k, v in values.items()))
         dev = jax.devices()[0]
         _env_last[:] = [values, f"{config}\n{dev.platform}\n{getattr(dev, 'device_kind', '')}\n"
                                 f"{jax.device_count()}\n{jax.process_count()}"]

@@ -54,9 +54,11 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
-__all__ = ["AXIS", "device_list", "make_mesh", "request_devices", "use_all_cores", "padded_size",
+from .programs import program_config
+
+__all__ = ["AXIS", "device_list", "make_mesh", "pile_workers", "request_devices", "use_all_cores", "padded_size",
            "pad_rows", "put", "to_host", "over_devices", "run_device", "rows_on_host",
-           "is_main_process", "usable_cores",
+           "is_main_process", "usable_cores", "threads_share_config",
            "max_cpu_devices", "CPU_DEVICES_PER_CORE", "DEFAULT_DEVICES"]
 
 AXIS = "runs"
@@ -192,6 +194,18 @@ def device_list(value, n_runs: int | None = None) -> list | None:
     return devs[:n]
 
 
+def pile_workers(devices, mesh: Mesh | None, n_runs: int) -> int:
+    """Threads for a batch run one pile per call on CPU (``granjax.drivers.PileBatch``): one per
+    device of the mesh; with ``devices="auto"`` and a single visible device, one per usable
+    core (XLA:CPU runs calls made from several threads at the same time, on one device too);
+    never more than the runs."""
+    if mesh is not None:
+        return min(mesh.size, n_runs)
+    if isinstance(devices, str) and parse_devices(devices) == "auto":
+        return max(min(usable_cores(), n_runs), 1)
+    return 1
+
+
 def make_mesh(devices, n_runs: int | None = None) -> Mesh | None:
     """1-D mesh (axis ``"runs"``) of ``device_list(devices, n_runs)``; ``None`` for no mesh."""
     devs = device_list(devices, n_runs)
@@ -311,13 +325,23 @@ def _over_rows(fn, mesh: Mesh | None, params, xs, shared, k: int):
         lambda i: jax.tree_util.tree_flatten(jax.device_put(block(i), devs[i])), range(D)))
 
 
+def threads_share_config() -> bool:
+    """Whether a new thread sees this thread's JAX configuration (``programs.program_config``).
+    A configuration context (``with jax.enable_x64(True):``) is thread-local: a program called
+    from another thread would be traced under the global configuration instead, so the callers
+    that use threads stay on this one when this is False."""
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        return pool.submit(program_config).result() == program_config()
+
+
 def _in_threads(f, items) -> list:
     """``[f(x) for x in items]``, one thread per item: XLA:CPU runs a call on the calling
     thread (it releases the GIL), so threads are what makes CPU devices run at the same time;
-    on GPUs calls return at once."""
+    on GPUs calls return at once. On this thread alone when the others would not see its JAX
+    configuration (``threads_share_config``)."""
     items = list(items)
-    if len(items) == 1:
-        return [f(items[0])]
+    if len(items) == 1 or not threads_share_config():
+        return [f(x) for x in items]
     with ThreadPoolExecutor(max_workers=len(items)) as pool:
         return list(pool.map(f, items))
 

@@ -59,3 +59,16 @@ def test_a_sweep_after_a_simulate_of_the_same_N_compiles_nothing(caplog):
     # and the pile at 24 deg has the same numbers alone and in either sweep
     assert np.array_equal(res.results[1].raw["theta"], one.raw["theta"])
     assert np.array_equal(res5.results[3].raw["theta"], one.raw["theta"])
+
+
+def test_threads_are_used_only_where_they_see_the_callers_configuration():
+    from granjax import sharding
+    assert sharding.threads_share_config()
+    with jax.log_compiles(True):  # logging changes no program: threads may run them
+        assert sharding.threads_share_config()
+    with jax.enable_x64(not jax.config.jax_enable_x64):  # a thread-local context: they may not
+        assert not sharding.threads_share_config()
+        assert sharding.pile_workers("auto", None, 4) >= 1
+    assert sharding.pile_workers(None, None, 4) == 1
+    assert sharding.pile_workers("auto", None, 1) == 1
+    assert sharding.pile_workers("auto", None, 64) == min(sharding.usable_cores(), 64)
