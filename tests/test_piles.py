@@ -9,7 +9,8 @@ import pytest
 import granjax
 from granjax import drivers
 
-N = 7  # an N no other test module uses: the programs below are this module's own
+N = 11  # an N no other test module uses: the programs below are this module's own (test_blowup
+# compiles N = 7 with a patched event budget)
 
 
 def _run(phis, run, monkeypatch, piles: bool):
