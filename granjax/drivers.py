@@ -314,11 +314,20 @@ def start_batch(params: Params, keys, static, dyn):
 
 
 @stored_jit
-def advance_batch(params: Params, carry: Carry, n_steps, static, dyn):
+def advance_batch(params: Params, carry: Carry, n_steps, static, dyn, n_pieces=1):
+    """Every run of the batch advanced by ``n_pieces`` pieces of ``n_steps`` grid steps each
+    (``advance``): the numbers of as many calls, each piece ending with its remainder chunk.
+    ``n_pieces`` traced (an int32 array): one program for any count; a Python int: unrolled."""
     run = traced_run(static, dyn)
 
     def one(p, c):
-        return advance(system_of(p, run), c, n_steps, run)
+        sys = system_of(p, run)
+        piece = lambda _, cc: advance(sys, cc, n_steps, run)
+        if isinstance(n_pieces, int):
+            for i in range(n_pieces):
+                c = piece(i, c)
+            return c
+        return lax.fori_loop(0, n_pieces, piece, c)
     return over_batch(one, params, carry, run.batch_layout)
 
 
@@ -384,11 +393,22 @@ def check_inputs(params: Params, run: RunSpec, *, n_runs: int | None = None,
 
 
 PIECE_CHUNKS = 10
-"""Chunks per piece of ``run_batch``: between pieces the host checks for blow-ups, draws the
-progress and writes the checkpoint. Fixed: every piece ends with the integrator's end-of-chunk
-work (``advance`` runs a remainder chunk, empty or not, and stick-slip refreshes P and settles
-there), so the pieces are part of what fixes the numbers (pieces that doubled when fast changed
-a run at 16 deg: notebooks/exploration.ipynb)."""
+"""Chunks per piece of ``run_batch``: between calls of one or more pieces (``CALL_S``) the host
+checks for blow-ups, draws the progress and writes the checkpoint (after every piece).
+Fixed: every piece ends with the integrator's end-of-chunk work (``advance`` runs a remainder
+chunk, empty or not, and stick-slip refreshes P and settles there), so the pieces are part of
+what fixes the numbers (pieces that doubled when fast changed a run at 16 deg:
+notebooks/exploration.ipynb); how many go into one call does not."""
+
+CALL_S = 0.25
+"""``run_batch`` gives a call of the advance program more pieces (twice as many, up to
+``MAX_PIECES_PER_CALL``) while one took less than this (seconds): the host's work between calls
+(blow-up checks, progress) and XLA's fixed cost per call (~0.4 ms per pile on CPU) are then
+paid once per several pieces. The pieces themselves, and so the numbers, are unchanged; with a
+checkpoint every call is one piece (the file is written after each)."""
+
+MAX_PIECES_PER_CALL = 64
+"""The most pieces ``run_batch`` gives one call (``CALL_S``)."""
 
 CHECKPOINT_FILE = "batch.npz"
 """Name of a batch's checkpoint inside the folder given as ``checkpoint=`` (``--resume DIR``)."""
@@ -437,11 +457,12 @@ class BlockBatch:
         self.carry = sharding.over_devices(lambda p, k, d: start_batch(p, k, self.static, d),
                                            self.mesh, self.flat, self.keys, self.dyn)
 
-    def advance(self, m: int) -> None:
-        moving = steps_static(self.static)
-        self.carry = sharding.over_devices(lambda p, c, nn, d: advance_batch(p, c, nn, moving, d),
-                                           self.mesh, self.flat, self.carry, jnp.asarray(m),
-                                           self.dyn)
+    def advance(self, m: int, k: int = 1) -> None:
+        """Every run by ``k`` pieces of ``m`` grid steps (``advance_batch``)."""
+        moving, kk = steps_static(self.static), jnp.asarray(k, jnp.int32)
+        self.carry = sharding.over_devices(
+            lambda p, c, nn, d: advance_batch(p, c, nn, moving, d, kk), self.mesh, self.flat,
+            self.carry, jnp.asarray(m), self.dyn)
         jax.block_until_ready(self.carry.e_prev)
 
     def marks(self) -> np.ndarray:
@@ -511,10 +532,10 @@ class PileBatch(BlockBatch):
         self.carries = self._each("start", lambda i: start_batch(self.params[i], self.keys[i],
                                                                  self.static, self.dyn))
 
-    def advance(self, m: int) -> None:
-        moving, mm = steps_static(self.static), jnp.asarray(m)
+    def advance(self, m: int, k: int = 1) -> None:
+        moving, mm, kk = steps_static(self.static), jnp.asarray(m), jnp.asarray(k, jnp.int32)
         self.carries = self._each("advance", lambda i: advance_batch(
-            self.params[i], self.carries[i], mm, moving, self.dyn))
+            self.params[i], self.carries[i], mm, moving, self.dyn, kk))
 
     def marks(self) -> np.ndarray:
         return np.concatenate(self._each(
@@ -534,7 +555,7 @@ class PileBatch(BlockBatch):
 
     def close(self) -> None:
         if self._pool is not None:
-            self._pool.shutdown()
+            self._pool.shutdown(cancel_futures=True)  # after Ctrl-C: no new pile starts
 
 
 def run_batch(params: Params, run: RunSpec, *, progress: bool | None = None, label="simulate",
@@ -635,15 +656,20 @@ def _run(batch, params, run, A, R, n_tr, lengths, total, show, notice, label, ck
         bar.update(done)
     t0 = time.perf_counter()
     piece = max(run.chunk * PIECE_CHUNKS, 1)
+    k = 1  # pieces per call: doubled while a call is short (``CALL_S``), one with a checkpoint
     try:
         end = 0
         for s, seg in enumerate([n_tr] + lengths):  # the transient, then the batches
             end += seg
             while done < end:  # pieces counted from the segment's start (as on a resume)
                 m = min(piece, end - done)
-                batch.advance(m)
-                done += m
-                bar.update(m)
+                kk = 1 if ck is not None or m < piece else min(k, (end - done) // piece)
+                t_call = time.perf_counter()
+                batch.advance(m, kk)
+                if time.perf_counter() - t_call < CALL_S:
+                    k = min(2 * k, MAX_PIECES_PER_CALL)
+                done += m * kk
+                bar.update(m * kk)
                 raise_if_bad(head(), A, R, params, run, partial=True)
                 if ck is not None:
                     save()

@@ -73,3 +73,25 @@ def test_threads_are_used_only_where_they_see_the_callers_configuration():
     assert sharding.pile_workers(None, None, 4) == 1
     assert sharding.pile_workers("auto", None, 1) == 1
     assert sharding.pile_workers("auto", None, 64) == min(sharding.usable_cores(), 64)
+
+
+@pytest.mark.parametrize("method, piles", [("stickslip", True), ("stickslip", False),
+                                           ("naive", False)])
+def test_pieces_per_call_change_no_number(monkeypatch, method, piles):
+    # chunk = 5: pieces of 50 steps, 17 of them in 8.2 time units, the last one short
+    run = granjax.RunSpec(t_transient=2.0, t_average=6.2, batches=3, chunk=5, method=method,
+                          batching="map" if method == "stickslip" else "vmap")
+    monkeypatch.setattr(drivers, "CALL_S", 0.0)  # one piece per call
+    one = _run([22.0, 30.0], run, monkeypatch, piles)
+    calls = []
+    advance = drivers.advance_batch
+
+    def counted(*args):
+        calls.append(int(args[5]))
+        return advance(*args)
+    monkeypatch.setattr(drivers, "advance_batch", counted)
+    monkeypatch.setattr(drivers, "CALL_S", 1e9)  # twice as many pieces after every call
+    grouped = _run([22.0, 30.0], run, monkeypatch, piles)
+    assert max(calls) >= 4, calls  # some call ran several pieces
+    for k in one:
+        assert np.array_equal(one[k], grouped[k]), k
