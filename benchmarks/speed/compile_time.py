@@ -415,7 +415,11 @@ def _markdown(res: dict, quick: bool) -> str:
          "first call; 'compilations' counts XLA compilations (jit cache misses, small eager "
          "programs included). 'values changed' repeats the call with other phi, phi_s, rho, J, "
          "seed, dt, durations, v_catch, theta_catch, omega0 (sweep: other angles; ramp: other "
-         "end angles and rate): 0 compilations means nothing was recompiled.", "",
+         "end angles and rate): 0 compilations means nothing was recompiled. The rows run in this "
+         "order in one process: since commit 2ca6c8f a stick-slip sweep runs the program of one "
+         "pile (`drivers.PileBatch`), so the sweep rows after the simulate rows of the same N "
+         "compile nothing but small eager helpers; the fresh-process sections below show a "
+         "sweep's own first call.", "",
          "| entry | method | N | batch | first (s) | again (s) | first - again (s) | XLA compile (s) | "
          "trace + lower (s) | compilations | compilations, values changed |",
          "|---|---|---|---|---|---|---|---|---|---|---|"]
