@@ -11,7 +11,8 @@ key computed *before* tracing, from what fixes the program:
 * the tree structure of the arguments (``str`` of the treedef: the classes and their static
   fields) and every array leaf's shape, dtype and weak type;
 * the source of every granjax module, the versions of python, jax, jaxlib, equinox, diffrax and
-  numpy, every ``jax.config`` value, ``XLA_FLAGS``, the backend and the device count, and the CPU
+  numpy, every ``jax.config`` value but the cache's and logging options (``program_config``),
+  ``XLA_FLAGS``, the backend and the device count, and the CPU
   (model and instruction-set flags: an executable is compiled for the machine's CPU).
 
 A hit deserializes the executable (``jax.experimental.serialize_executable``) and calls it; a
