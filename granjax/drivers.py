@@ -402,7 +402,8 @@ notebooks/exploration.ipynb); how many go into one call does not."""
 
 CALL_S = 0.25
 """``run_batch`` gives a call of the advance program more pieces (twice as many, up to
-``MAX_PIECES_PER_CALL``) while one took less than this (seconds): the host's work between calls
+``MAX_PIECES_PER_CALL``) while one took less than this (seconds), and half as many after one
+took more than four times this: the host's work between calls
 (blow-up checks, progress) and XLA's fixed cost per call (~0.4 ms per pile on CPU) are then
 paid once per several pieces. The pieces themselves, and so the numbers, are unchanged; with a
 checkpoint every call is one piece (the file is written after each)."""
@@ -428,13 +429,6 @@ def host_rows(tree, n: int):
     return jax.tree_util.tree_map(lambda x: sharding.to_host(x)[:n], tree)
 
 
-def check_head(c: Carry, n: int):
-    """What ``raise_if_bad`` reads, for the first ``n`` runs only (padding dropped)."""
-    from types import SimpleNamespace
-    h = lambda x: sharding.to_host(x)[:n]
-    return SimpleNamespace(bad=h(c.bad), st=SimpleNamespace(stalled=h(c.st.stalled), t=h(c.st.t)))
-
-
 def runs_as_piles(run: RunSpec, mesh) -> bool:
     """Whether ``run_batch`` runs its batch as independent piles (``PileBatch``): the
     ``lax.map`` layout, on CPU devices of one process (``sharding.rows_on_host``)."""
@@ -444,7 +438,9 @@ def runs_as_piles(run: RunSpec, mesh) -> bool:
 class BlockBatch:
     """A batch laid out as one array per leaf, split over the mesh's devices: every device runs
     the one-device program of its block (``sharding.over_devices``; padded to a multiple of the
-    device count, the padding dropped from what the host reads)."""
+    device count, the padding dropped from what the host reads). ``run_batch`` drives it, or a
+    ``PileBatch`` (the same methods), through ``start``, ``advance``, ``marks``, ``host``,
+    ``rows_like``, ``restore`` and ``close``."""
 
     def __init__(self, flat: Params, keys, n: int, mesh, static, dyn):
         self.n, self.mesh, self.static, self.dyn = n, mesh, static, dyn
@@ -486,7 +482,7 @@ class BlockBatch:
         pass
 
 
-class PileBatch(BlockBatch):
+class PileBatch:
     """A batch laid out as one carry per pile, each advanced by the program of a single pile,
     called from ``workers`` threads (each takes the next pile when it is free).
 
@@ -533,6 +529,7 @@ class PileBatch(BlockBatch):
                                                                  self.static, self.dyn))
 
     def advance(self, m: int, k: int = 1) -> None:
+        """Every pile by ``k`` pieces of ``m`` grid steps (``advance_batch``)."""
         moving, mm, kk = steps_static(self.static), jnp.asarray(m), jnp.asarray(k, jnp.int32)
         self.carries = self._each("advance", lambda i: advance_batch(
             self.params[i], self.carries[i], mm, moving, self.dyn, kk))
@@ -542,14 +539,17 @@ class PileBatch(BlockBatch):
             "marks", lambda i: np.asarray(marks_batch(self.params[i], self.carries[i]))))
 
     def host(self, part=lambda c: c):
+        """``part(carry)`` of every pile, numpy with a leading (n,) axis."""
         return jax.tree_util.tree_map(lambda *xs: np.concatenate([np.asarray(x) for x in xs]),
                                       *[part(c) for c in self.carries])
 
     def rows_like(self):
+        """The carry's leaves as ``jax.ShapeDtypeStruct`` with a leading (n,) axis."""
         return jax.tree_util.tree_map(
             lambda x: jax.ShapeDtypeStruct((self.n,) + x.shape[1:], x.dtype), self.carries[0])
 
     def restore(self, tree) -> None:
+        """Continue from ``tree`` (numpy leaves with a leading (n,) axis, e.g. a checkpoint)."""
         self.carries = [jax.tree_util.tree_map(lambda x: jnp.asarray(x[i:i + 1]), tree)
                         for i in range(self.n)]
 
@@ -666,8 +666,11 @@ def _run(batch, params, run, A, R, n_tr, lengths, total, show, notice, label, ck
                 kk = 1 if ck is not None or m < piece else min(k, (end - done) // piece)
                 t_call = time.perf_counter()
                 batch.advance(m, kk)
-                if time.perf_counter() - t_call < CALL_S:
+                took = time.perf_counter() - t_call
+                if took < CALL_S:
                     k = min(2 * k, MAX_PIECES_PER_CALL)
+                elif took > 4 * CALL_S:  # the piles got slower: back towards CALL_S a call
+                    k = max(k // 2, 1)
                 done += m * kk
                 bar.update(m * kk)
                 raise_if_bad(head(), A, R, params, run, partial=True)

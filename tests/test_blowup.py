@@ -21,16 +21,21 @@ def test_unstable_dt_is_refused_before_running():
         simulate(Params.from_degrees(N=50), RunSpec(dt=0.1))
 
 
-def test_a_stalled_run_stops_and_is_raised(monkeypatch):
+def test_a_stalled_run_stops_and_is_raised(monkeypatch, request):
     # With no budget for events (sub-steps beyond one per grid step), the first event stalls:
     # the run must stop there (time not advanced past it), be flagged, and be raised.
     import jax
 
+    from granjax import programs
     from granjax.drivers import initial_state
     from granjax.integrators import stickslip
     from granjax.system import make_system
 
     monkeypatch.setattr(stickslip, "MAX_ITER_PER_STEP", 0)
+    # the patched budget is baked into the programs compiled here but is in no key: keep them
+    # out of the session's program store (which every worker reads) and drop them afterwards
+    monkeypatch.setattr(programs, "store_dir", lambda: None)
+    request.addfinalizer(jax.clear_caches)
     p = Params.from_degrees(N=7, phi=30.0)  # a size no other test compiles: traced anew
     run = RunSpec(dt=0.01, t_transient=0.0, t_average=5.0)
     sys = make_system(p)
