@@ -403,10 +403,10 @@ notebooks/exploration.ipynb); how many go into one call does not."""
 CALL_S = 0.25
 """``run_batch`` gives a call of the advance program more pieces (twice as many, up to
 ``MAX_PIECES_PER_CALL``) while one took less than this (seconds), and half as many after one
-took more than four times this: the host's work between calls
-(blow-up checks, progress) and XLA's fixed cost per call (~0.4 ms per pile on CPU) are then
-paid once per several pieces. The pieces themselves, and so the numbers, are unchanged; with a
-checkpoint every call is one piece (the file is written after each)."""
+took more than four times this: the host's work between calls (blow-up checks, progress) and
+XLA's fixed cost per call (0.5-0.8 ms per pile at N = 50 on CPU) are then paid once per several
+pieces. The pieces themselves, and so the numbers, are unchanged; with a checkpoint every call
+is one piece (the file is written after each)."""
 
 MAX_PIECES_PER_CALL = 64
 """The most pieces ``run_batch`` gives one call (``CALL_S``)."""
