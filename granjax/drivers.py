@@ -110,6 +110,12 @@ def integrator_of(run: RunSpec, loop_kind: str | None = None) -> AbstractIntegra
     return integ if loop_kind is None else integ.with_loop(loop_kind)
 
 
+def replica_start_input(run: RunSpec, replica: int, N: int):
+    """What a one-pile start program takes for replica ``replica`` of ``run`` (its key
+    fold_in(PRNGKey(seed), replica), as ``start_inputs`` turns it: the draws of a random start)."""
+    return start_inputs(run, draws.replica_keys(run.seed, 1, first=replica), N)[0]
+
+
 def initial_state(sys: System, key, run: RunSpec, loop_kind: str | None = None) -> PileState:
     """The integrator's state at t = 0 from ``initial_arrays``."""
     theta, omega, held = initial_arrays(sys, key, run)
@@ -435,6 +441,12 @@ def runs_as_piles(run: RunSpec, mesh) -> bool:
     return run.batch_layout == "map" and sharding.rows_on_host(mesh)
 
 
+def _with_rows(tree, n: int):
+    """``tree``'s leaves as ``jax.ShapeDtypeStruct`` with their leading axis made (n,)."""
+    return jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((n,) + x.shape[1:], x.dtype),
+                                  tree)
+
+
 class BlockBatch:
     """A batch laid out as one array per leaf, split over the mesh's devices: every device runs
     the one-device program of its block (``sharding.over_devices``; padded to a multiple of the
@@ -471,8 +483,7 @@ class BlockBatch:
 
     def rows_like(self):
         """The carry's leaves as ``jax.ShapeDtypeStruct`` with a leading (n,) axis."""
-        return jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct((self.n,) + x.shape[1:], x.dtype), self.carry)
+        return _with_rows(self.carry, self.n)
 
     def restore(self, tree) -> None:
         """Continue from ``tree`` (numpy leaves with a leading (n,) axis, e.g. a checkpoint)."""
@@ -507,9 +518,12 @@ class PileBatch:
         self.keys = [jnp.asarray(keys[i:i + 1]) for i in range(n)]
         self.carries = None
         self._warm = set()
-        # other threads would trace under the global configuration, not this thread's
-        use = min(workers, n) if sharding.threads_share_config() else 1
+        use = min(workers, n)
         self._pool = ThreadPoolExecutor(max_workers=use) if use > 1 else None
+        if self._pool is not None and not sharding.threads_share_config(self._pool):
+            # other threads would trace under the global configuration, not this thread's
+            self._pool.shutdown()
+            self._pool = None
 
     def _each(self, what: str, f) -> list:
         """[f(i) for every pile], all ready; the first call of ``what`` made alone. A worker
@@ -545,8 +559,7 @@ class PileBatch:
 
     def rows_like(self):
         """The carry's leaves as ``jax.ShapeDtypeStruct`` with a leading (n,) axis."""
-        return jax.tree_util.tree_map(
-            lambda x: jax.ShapeDtypeStruct((self.n,) + x.shape[1:], x.dtype), self.carries[0])
+        return _with_rows(self.carries[0], self.n)
 
     def restore(self, tree) -> None:
         """Continue from ``tree`` (numpy leaves with a leading (n,) axis, e.g. a checkpoint)."""

@@ -172,7 +172,7 @@ def _versions() -> str:
     return "\n".join(out)
 
 
-_env_last: list = [None, None]  # (program_config(), its string) of the last call
+_env_last: list = [None, None]  # (jax.config.values, the string of its program_config) last
 
 _NOT_IN_PROGRAMS = ("jax_persistent_cache", "jax_compilation_cache", "jax_log_compiles",
                     "jax_explain_cache_misses", "jax_logging_level", "jax_debug_log_modules")
@@ -191,9 +191,9 @@ def _environment() -> str:
     """What may change within a process: JAX's configuration, XLA_FLAGS, the devices. Written
     out again only when the configuration changed since the last call (a call of a stored
     program costs ~0.1 ms more than the plain one, not 0.3: measured)."""
-    values = program_config()
-    if values != _env_last[0]:
-        config = repr(sorted((k, repr(v)) for k, v in values.items()))
+    values = jax.config.values
+    if values != _env_last[0]:  # filtered only when something changed: this runs every call
+        config = repr(sorted((k, repr(v)) for k, v in program_config().items()))
         dev = jax.devices()[0]
         _env_last[:] = [values, f"{config}\n{dev.platform}\n{getattr(dev, 'device_kind', '')}\n"
                                 f"{jax.device_count()}\n{jax.process_count()}"]

@@ -68,7 +68,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import checkpoint, draws, drivers, model
+from . import checkpoint, drivers, model
 from .drivers import (
     Carry,
     advance_chunk,
@@ -504,8 +504,8 @@ def start(params: Params, run: RunSpec, replica: int = 0) -> Carry:
     if np.ndim(params.phi) != 0:
         raise ValueError("ramp runs take one parameter set (scalar phi)")
     static, dyn = split_run(run)
-    key = draws.replica_keys(run.seed, 1, first=replica)
-    return _start_one(traced_params(params), drivers.start_inputs(run, key, params.N)[0], static, dyn)
+    return _start_one(traced_params(params), drivers.replica_start_input(run, replica, params.N),
+                      static, dyn)
 
 
 def advance_windows(params: Params, run: RunSpec, carry: Carry, *, n_windows: int,

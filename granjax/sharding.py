@@ -325,13 +325,17 @@ def _over_rows(fn, mesh: Mesh | None, params, xs, shared, k: int):
         lambda i: jax.tree_util.tree_flatten(jax.device_put(block(i), devs[i])), range(D)))
 
 
-def threads_share_config() -> bool:
-    """Whether a new thread sees this thread's JAX configuration (``programs.program_config``).
-    A configuration context (``with jax.enable_x64(True):``) is thread-local: a program called
-    from another thread would be traced under the global configuration instead, so the callers
-    that use threads stay on this one when this is False."""
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        return pool.submit(program_config).result() == program_config()
+def threads_share_config(pool: ThreadPoolExecutor | None = None) -> bool:
+    """Whether the threads of ``pool`` (default: a new thread) see this thread's JAX
+    configuration (``programs.program_config``). A configuration context (``with
+    jax.enable_x64(True):``) is thread-local: a program called from another thread would be
+    traced under the global configuration instead, so the callers that use threads stay on this
+    one when this is False. Pass the pool that will do the work: it then answers without a
+    thread of its own."""
+    if pool is None:
+        with ThreadPoolExecutor(max_workers=1) as one:
+            return threads_share_config(one)
+    return pool.submit(program_config).result() == program_config()
 
 
 def _in_threads(f, items) -> list:
@@ -340,10 +344,12 @@ def _in_threads(f, items) -> list:
     on GPUs calls return at once. On this thread alone when the others would not see its JAX
     configuration (``threads_share_config``)."""
     items = list(items)
-    if len(items) == 1 or not threads_share_config():
-        return [f(x) for x in items]
+    if len(items) == 1:
+        return [f(items[0])]
     with ThreadPoolExecutor(max_workers=len(items)) as pool:
-        return list(pool.map(f, items))
+        if threads_share_config(pool):
+            return list(pool.map(f, items))
+    return [f(x) for x in items]
 
 
 def _assemble(mesh: Mesh, outs: list):
@@ -374,8 +380,8 @@ def over_devices(fn, mesh: Mesh | None, params, xs, *shared, rows_per_call: int 
     all the reproduction's batches of the same N and settings). Only for programs whose rows
     are independent and whose arithmetic per row does not depend on the batch (the ``lax.map``
     layout: ``RunSpec.batching``), and for long calls: each call costs host-side dispatch and
-    copies (the sweeps of ``granjax.drivers`` call once per piece of 10 chunks and were ~1.3x
-    slower with one row per call at N = 50, 2 devices, so they keep whole blocks)."""
+    copies of the rows through host memory (``granjax.drivers.PileBatch``, which runs the
+    drivers' sweeps one pile per call, keeps each pile's carry on its device instead)."""
     if rows_per_call is not None and rows_on_host(mesh):
         return _over_rows(fn, mesh, params, xs, shared, int(rows_per_call))
     if mesh is None:

@@ -17,7 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .. import draws, drivers, model
+from .. import drivers, model
 from ..drivers import SimulationError, initial_arrays
 from ..integrators.events import THETA_CATCH, V_CATCH
 from ..observables import summarize
@@ -216,8 +216,7 @@ def steady_point_full(params: Params, run: RunSpec, *, carries: list | None = No
     marks, hops, held_end, ends, diag = [], [], [], [], []
     for r in range(run.replicas):
         if carries is None:
-            key = draws.replica_keys(run.seed, 1, first=r)
-            c = _start_one(tp, drivers.start_inputs(run, key, params.N)[0], static, dyn)
+            c = _start_one(tp, drivers.replica_start_input(run, r, params.N), static, dyn)
         else:
             c = carries[r]
         c = _rebase_one(tp, c, moving, dyn)
