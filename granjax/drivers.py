@@ -272,13 +272,15 @@ def traced_params(params: Params) -> Params:
 
 def split_run(run: RunSpec):
     """(what fixes the compiled code, what is a traced value): changing the seed, a duration,
-    dt, omega0 or an integrator's tolerances (v_catch, theta_catch) does not recompile.
+    dt, omega0 or an integrator's tolerances (v_catch, theta_catch) does not recompile. The
+    layout is the resolved one (``RunSpec.batch_layout``): ``batching="auto"`` and the layout it
+    stands for share their programs.
 
     Returns:
         (static, dyn): a hashable tuple, and (dt, omega0, integrator) with every float leaf a
         JAX array (the integrator's static fields stay static under ``eqx.filter_jit``).
     """
-    static = (run.start, run.model, run.chunk, run.batching)
+    static = (run.start, run.model, run.chunk, run.batch_layout)
     as_array = lambda x: jnp.asarray(x, default_dtype())
     integ = jax.tree_util.tree_map(as_array, run.integrator)
     return static, (as_array(run.dt), as_array(run.omega0), integ)

@@ -17,6 +17,7 @@ import argparse
 import math
 import platform
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -47,6 +48,13 @@ def orbit_start(sys, p: Params, u0: float):
                                          jnp.zeros(1, bool))
 
 
+# the step count, the step and the angle are traced: one program per method serves every dt
+# and angle (a closure over them made one program per call: 4 per angle)
+_ADVANCE = dict(
+    stickslip=eqx.filter_jit(lambda sys, s, n, h: internal.stickslip_advance(sys, s, n, h, 1e-3)),
+    naive=eqx.filter_jit(lambda sys, s, n, h: internal.naive_advance(sys, s, n, h)))
+
+
 def one_grain_orbit_errors(method: str, phi_deg: float, dts, periods: int = 20,
                            phi_s_deg: float = 40.0, rho: float = 1.0, J: float = 0.5):
     """Relative error of one grain's mean downhill velocity against the exact orbit.
@@ -64,12 +72,9 @@ def one_grain_orbit_errors(method: str, phi_deg: float, dts, periods: int = 20,
     for dt in dts:
         n = int(round(periods * T / dt))
         h = periods * T / n
-        if method == "stickslip":
-            st1 = jax.jit(lambda s: internal.stickslip_advance(sys, s, n, h, 1e-3))(st0)
-        elif method == "naive":
-            st1 = jax.jit(lambda s: internal.naive_advance(sys, s, n, h))(st0)
-        else:
+        if method not in _ADVANCE:
             raise ValueError(f"method = {method!r} must be one of 'stickslip', 'naive'")
+        st1 = _ADVANCE[method](sys, st0, jnp.asarray(n, jnp.int32), jnp.asarray(h, st0.theta.dtype))
         dx = model.displacement(st1.theta, st1.k, sys.phi_s) - x0
         errs.append(abs(float(dx[0]) / (periods * T) - v_exact) / v_exact)
     errs = np.array(errs)
