@@ -2,6 +2,8 @@
 numbers as the batched program (``drivers.BlockBatch``), bit for bit, and the program of one
 pile serves every batch size, so a sweep after a simulate of the same N compiles nothing."""
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -11,6 +13,9 @@ from granjax import drivers
 
 N = 11  # an N no other test module uses: the programs below are this module's own (test_blowup
 # compiles N = 7 with a patched event budget)
+PHIS, REPLICAS, CHUNK = [20.0, 26.0, 45.0], 2, 5
+"""The two tests that compare layouts run these 6 piles in chunks of 5 steps (pieces of 50), so
+that they share two programs: the one-pile program and the 6-pile batched one."""
 
 
 def _run(phis, run, monkeypatch, piles: bool):
@@ -22,11 +27,10 @@ def _run(phis, run, monkeypatch, piles: bool):
 
 @pytest.mark.parametrize("start", ["random", "rest"])
 def test_piles_give_the_numbers_of_the_batched_program(monkeypatch, start):
-    run = granjax.RunSpec(t_transient=1.0, t_average=2.0, batches=2, replicas=2, start=start,
-                          batching="map", chunk=30)
-    phis = [20.0, 26.0, 45.0]
-    a = _run(phis, run, monkeypatch, piles=True)
-    b = _run(phis, run, monkeypatch, piles=False)
+    run = granjax.RunSpec(t_transient=1.0, t_average=2.0, batches=2, replicas=REPLICAS,
+                          start=start, batching="map", chunk=CHUNK)
+    a = _run(PHIS, run, monkeypatch, piles=True)
+    b = _run(PHIS, run, monkeypatch, piles=False)
     assert a.keys() == b.keys()
     for k in a:
         assert np.array_equal(a[k], b[k]), k
@@ -40,8 +44,10 @@ store, ``granjax.programs``, when the session's cache is on)."""
 
 
 def test_a_sweep_after_a_simulate_of_the_same_N_compiles_nothing(caplog):
+    """Nor does it with ``batching="map"`` spelled out (``drivers.split_run`` keys the programs by
+    the resolved layout)."""
     p = granjax.Params.from_degrees(N=N, phi=24.0, phi_s=38.0)
-    run = granjax.RunSpec(t_transient=0.5, t_average=0.5, batches=1)
+    run = granjax.RunSpec(t_transient=0.5, t_average=0.5, batches=1)  # its own programs
 
     def compiled(f):
         caplog.clear()
@@ -52,7 +58,9 @@ def test_a_sweep_after_a_simulate_of_the_same_N_compiles_nothing(caplog):
 
     one, first = compiled(lambda: granjax.simulate(p, run, progress=False))
     assert first, "the simulate compiled none of the drivers' programs: nothing to share"
-    res, again = compiled(lambda: granjax.sweep(p, [18.0, 24.0, 30.0], run, progress=False))
+    # batching="map", the layout "auto" stands for with this method: the same programs
+    as_map = dataclasses.replace(run, batching="map")
+    res, again = compiled(lambda: granjax.sweep(p, [18.0, 24.0, 30.0], as_map, progress=False))
     assert not again, f"the sweep compiled {again}"
     res5, again = compiled(lambda: granjax.sweep(p, [18.0, 20.0, 22.0, 24.0, 26.0], run,
                                                  progress=False))
@@ -79,10 +87,10 @@ def test_threads_are_used_only_where_they_see_the_callers_configuration():
                                            ("naive", False)])
 def test_pieces_per_call_change_no_number(monkeypatch, method, piles):
     # chunk = 5: pieces of 50 steps, 17 of them in 8.2 time units, the last one short
-    run = granjax.RunSpec(t_transient=2.0, t_average=6.2, batches=3, chunk=5, method=method,
-                          batching="map" if method == "stickslip" else "vmap")
+    run = granjax.RunSpec(t_transient=2.0, t_average=6.2, batches=3, chunk=CHUNK, method=method,
+                          replicas=REPLICAS, batching="map" if method == "stickslip" else "vmap")
     monkeypatch.setattr(drivers, "CALL_S", 0.0)  # one piece per call
-    one = _run([22.0, 30.0], run, monkeypatch, piles)
+    one = _run(PHIS, run, monkeypatch, piles)
     calls = []
     advance = drivers.advance_batch
 
@@ -91,7 +99,7 @@ def test_pieces_per_call_change_no_number(monkeypatch, method, piles):
         return advance(*args)
     monkeypatch.setattr(drivers, "advance_batch", counted)
     monkeypatch.setattr(drivers, "CALL_S", 1e9)  # twice as many pieces after every call
-    grouped = _run([22.0, 30.0], run, monkeypatch, piles)
+    grouped = _run(PHIS, run, monkeypatch, piles)
     assert max(calls) >= 4, calls  # some call ran several pieces
     for k in one:
         assert np.array_equal(one[k], grouped[k]), k
