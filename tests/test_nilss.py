@@ -104,8 +104,10 @@ def test_pile_consistency():
     P = Params.from_degrees(N=8, phi=26.0)
     run = RunSpec(dt=0.01, t_transient=30.0, t_average=0.0, replicas=1, seed=1)
     (state,) = sh.prepare_states(P, run, mothers=1, per_mother=1, spacing=0.0)
+    # N, m, wrt, dT and n_samples those of the benchmark's quick run (test_benchmark_quick_smoke
+    # below): one compiled segment for both
     m, K, wrt = 3, 12, ("phi", "rho")
-    step = _Spy(nilss.pile_segment(P, run, wrt, dT=1.0, n_samples=4))
+    step = _Spy(nilss.pile_segment(P, run, wrt, dT=1.0, n_samples=5))
     rec, c = nilss.nilss_core(step, state, 16, m, 2, K, seed=0)
     assert rec["C"].shape == (K, m, m) and rec["d"].shape == (K, m, 2)
     assert rec["R"].shape == (K, m, m) and rec["dI"].shape == (K, 2 + m, 8)
@@ -129,7 +131,7 @@ def test_pile_consistency():
     dom = rng.standard_normal(8) * free
     V = np.zeros((2 + m, 16))
     V[2] = np.concatenate([dth, dom])
-    seg = lambda cc, Vv: nilss._pile_seg(P, cc, wrt, jnp.asarray(Vv), 4, 25, sh.dynamics(run))
+    seg = lambda cc, Vv: nilss._pile_seg(P, cc, wrt, jnp.asarray(Vv), 5, 20, sh.dynamics(run))
     out = seg(c, V)
     eps = 1e-6
     ends = []

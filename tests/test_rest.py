@@ -10,7 +10,9 @@ from granjax.params import Params, RunSpec
 @pytest.mark.parametrize("N", [1, 10, 50])
 def test_rest_stays_exactly_at_rest(N):
     phis = [0.0, 14.0, 30.0, 39.5]
-    run = RunSpec(dt=0.01, t_transient=0.0, t_average=1000.0, start="rest", batches=2)
+    # chunk = 50, as tests/test_energy.py, so that both share one program: 2000 chunk ends, each
+    # recomputing P and settling the held set, and still nothing moves
+    run = RunSpec(dt=0.01, t_transient=0.0, t_average=1000.0, start="rest", batches=2, chunk=50)
     results, _, _ = sweep(Params.from_degrees(N=N), phis, run)
     for res in results:
         raw = res.raw

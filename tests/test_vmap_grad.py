@@ -10,7 +10,7 @@ import pytest
 from granjax.drivers import run_pile, simulate, sweep
 from granjax.params import Params, RunSpec
 
-SHORT = RunSpec(dt=0.01, t_transient=0.0, t_average=5.0, batches=1, chunk=50)
+SHORT = RunSpec(dt=0.01, t_transient=0.0, t_average=5.0, batches=1)  # 5 chunks of 100 steps
 
 
 @pytest.mark.parametrize("batching", ["vmap", "map"])
