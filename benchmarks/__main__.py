@@ -9,7 +9,7 @@ Two kinds of entries:
   compile): they share the flags below (``--quick``: the smoke versions, ``<name>_quick.md``)
   and write ``<out>/<name>.md`` and ``.json`` (default ``docs/benchmarks``);
 * the scripts (orbit, snapshot, catch_sensitivity, grad_memory, sensitivity_chaos, nilss, fdt_response,
-  devices, batched): each takes its own flags (``python -m benchmarks NAME --help``), the same as
+  devices, batched, suite_profile): each takes its own flags (``python -m benchmarks NAME --help``), the same as
   ``python -m benchmarks.KIND.NAME``.
 """
 
@@ -118,6 +118,9 @@ BENCHMARKS: dict[str, Benchmark] = {
     "batched": Benchmark(
         "benchmarks.speed.batched", "speed",
         "the accurate method batched by vmap: masked against branching, map and naive; anatomy"),
+    "suite_profile": Benchmark(
+        "benchmarks.speed.suite_profile", "speed",
+        "where the test suite's time goes (a pytest plugin: per module, per compiled program)"),
     "devices": Benchmark(
         "benchmarks.speed.devices", "speed",
         "scaling across devices: one sweep per device count, wall time, bit-identical runs"),
