@@ -63,6 +63,8 @@ def one_grain_orbit_errors(method: str, phi_deg: float, dts, periods: int = 20,
     integrates exactly ``periods`` periods with a step that divides the window (the nearest to
     each requested dt), so the error is the integrator's alone. Angles in degrees.
     Returns (errors per dt, the fitted log-log convergence order, exact velocity, period)."""
+    if method not in _ADVANCE:
+        raise ValueError(f"method = {method!r} must be one of 'stickslip', 'naive'")
     p = Params.from_degrees(N=1, phi=phi_deg, phi_s=phi_s_deg, rho=rho, J=J)
     sys = make_system(p)
     T, v_exact, u0 = one_grain_orbit(p)
@@ -72,8 +74,6 @@ def one_grain_orbit_errors(method: str, phi_deg: float, dts, periods: int = 20,
     for dt in dts:
         n = int(round(periods * T / dt))
         h = periods * T / n
-        if method not in _ADVANCE:
-            raise ValueError(f"method = {method!r} must be one of 'stickslip', 'naive'")
         st1 = _ADVANCE[method](sys, st0, jnp.asarray(n, jnp.int32), jnp.asarray(h, st0.theta.dtype))
         dx = model.displacement(st1.theta, st1.k, sys.phi_s) - x0
         errs.append(abs(float(dx[0]) / (periods * T) - v_exact) / v_exact)

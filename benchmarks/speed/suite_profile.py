@@ -18,12 +18,12 @@ is their test's wall time.
 
 from __future__ import annotations
 
+import argparse
 import collections
 import json
 import logging
 import os
 import re
-import sys
 import time
 from pathlib import Path
 
@@ -66,6 +66,8 @@ def pytest_configure(config):
 
 
 def pytest_runtest_protocol(item, nextitem):
+    if not os.environ.get(ENV):
+        return
     from granjax import programs
     _now.update(test=item.nodeid, t0=time.perf_counter(), store=programs.stats())
 
@@ -133,11 +135,13 @@ def summarize(where: str, top: int = 25) -> str:
 
 
 def main(argv=None) -> None:
-    """``python -m benchmarks suite_profile DIR``: print the summary of DIR."""
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if len(argv) != 1 or argv[0].startswith("-"):
-        raise SystemExit(__doc__)
-    print(summarize(argv[0]))
+    """``python -m benchmarks suite_profile DIR [--top K]``: print the summary of DIR."""
+    ap = argparse.ArgumentParser(prog="python -m benchmarks suite_profile", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dir", help=f"the folder the plugin wrote to (${ENV})")
+    ap.add_argument("--top", type=int, default=25, help="rows per table (default 25)")
+    a = ap.parse_args(argv)
+    print(summarize(a.dir, a.top))
 
 
 if __name__ == "__main__":
