@@ -30,31 +30,43 @@ def _batch(start="random", phis=PHIS, n_warm=150):
         return run.integrator.init(sys, *drivers.initial_arrays(sys, k, run))
 
     st = jax.jit(jax.vmap(init, in_axes=(axes, 0)))(params, keys)
-    if n_warm:
-        st = _vmapped(gj.StickSlip(), params, axes, n_warm)(params, st)
+    if n_warm:  # the branching program of the comparisons below: no program of its own
+        st = _one_at_a_time(gj.StickSlip(), params, st, n_warm)
     return params, axes, st
 
 
-def _vmapped(integ, params, axes, n):
+# The step count is a traced argument: one program per integrator and batch shape serves every
+# horizon (the warm-up, the comparisons, the rest check)
+@eqx.filter_jit
+def _vmapped_advance(integ, params, st, n):
     def adv(p, s):
         return integ.advance(drivers.system_of(p, gj.RunSpec(dt=0.01)), s, n, 0.01)
-    return jax.jit(jax.vmap(adv, in_axes=(axes, 0)))
+    return jax.vmap(adv, in_axes=(drivers.batch_axes(params), 0))(params, st)
 
 
-def _one_at_a_time(integ, params, st, n):
+def _vmapped(integ, params, st, n):
+    return _vmapped_advance(integ, params, st, jnp.asarray(n))
+
+
+@eqx.filter_jit
+def _map_advance(integ, params, st, n):
     batched, shared = eqx.partition(params, lambda x: jnp.ndim(x) > 0)
 
     def adv(a):
         p, s = eqx.combine(a[0], shared), a[1]
         return integ.advance(drivers.system_of(p, gj.RunSpec(dt=0.01)), s, n, 0.01)
-    return jax.jit(lambda b, s: jax.lax.map(adv, (b, s)))(batched, st)
+    return jax.lax.map(adv, (batched, st))
+
+
+def _one_at_a_time(integ, params, st, n):
+    return _map_advance(integ, params, st, jnp.asarray(n))
 
 
 @pytest.fixture(scope="module")
 def flowing():
     params, axes, st = _batch()
     n = 200  # 2 time units: chaos has not yet amplified round-off beyond 1e-12
-    masked = _vmapped(gj.StickSlip(masked=True), params, axes, n)(params, st)
+    masked = _vmapped(gj.StickSlip(masked=True), params, st, n)
     branch = _one_at_a_time(gj.StickSlip(), params, st, n)
     return st, masked, branch
 
@@ -80,8 +92,9 @@ def test_members_reach_their_targets_at_different_iterations(flowing):
 
 
 def test_masked_keeps_rest_bit_exactly():
-    params, axes, st = _batch(start="rest", phis=[5.0, 12.0, 18.0], n_warm=0)
-    out = _vmapped(gj.StickSlip(masked=True), params, axes, 300)(params, st)
+    # five angles below phi_s as the flowing batch has: the same masked program
+    params, axes, st = _batch(start="rest", phis=[5.0, 9.0, 12.0, 15.0, 18.0], n_warm=0)
+    out = _vmapped(gj.StickSlip(masked=True), params, st, 300)
     phi_s = float(gj.Params.from_degrees(N=N).phi_s)
     assert np.all(np.asarray(out.theta) == np.float64(-phi_s) * np.ones(1))
     assert np.all(np.asarray(out.omega) == 0.0)
@@ -112,7 +125,7 @@ def test_masked_one_grain_orbit_equals_branching():
         sys = drivers.system_of(q, run)
         return run.integrator.init(sys, jnp.zeros(1), -jnp.ones(1) * 0.5, jnp.zeros(1, bool))
     st = jax.jit(jax.vmap(init, in_axes=(axes,)))(params)
-    masked = _vmapped(gj.StickSlip(masked=True), params, axes, 1000)(params, st)
+    masked = _vmapped(gj.StickSlip(masked=True), params, st, 1000)
     branch = _one_at_a_time(gj.StickSlip(), params, st, 1000)
     assert np.all(np.asarray(branch.n_hops) >= 5)
     np.testing.assert_allclose(masked.theta, branch.theta, rtol=0, atol=1e-13)

@@ -31,7 +31,8 @@ def test_rest_stays_exactly_at_rest(N):
 
 @pytest.mark.parametrize("N", [1, 10])
 def test_rest_flows_above_phi_s(N):
-    run = RunSpec(dt=0.01, t_transient=0.0, t_average=50.0, start="rest", batches=2)
+    # the rest run's settings but its duration: the programs of the test above (N = 1, 10)
+    run = RunSpec(dt=0.01, t_transient=0.0, t_average=50.0, start="rest", batches=2, chunk=50)
     results, _, _ = sweep(Params.from_degrees(N=N), [40.5, 45.0], run)
     for res in results:
         v = np.asarray(res["v_mean"])
