@@ -126,8 +126,6 @@ def env_markdown(env: dict) -> str:
     ])
 
 
-
-
 def write_outputs(out_dir: str | Path, name: str, env: dict, payload: dict, markdown: str) -> tuple[Path, Path]:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

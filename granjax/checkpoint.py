@@ -112,8 +112,6 @@ def read(path) -> tuple[dict, dict, dict | None]:
     return data, saved, prov
 
 
-
-
 def save(path, arrays: dict, settings: dict, **scalars) -> None:
     """Write ``arrays`` (name -> array), ``settings`` and the provenance to ``path`` atomically
     (temporary file in the same folder, fsync, ``os.replace``). ``scalars``: more named

@@ -454,8 +454,6 @@ def _with_flag(msg: str, command: str | None = None) -> str:
     return f"{msg} ({flag})" if flag else msg
 
 
-
-
 # ------------------------------------------------------------------------ paths and output
 
 def _problem(e: OSError) -> str:

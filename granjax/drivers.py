@@ -247,9 +247,6 @@ def outputs(run: RunSpec, c: Carry, e0, marks, k0) -> dict:
 # ------------------------------------------------------------------------ the user's edge
 
 
-
-
-
 def batch_params(params: Params, A: int, R: int) -> Params:
     """Leaves that vary over the A parameter sets become (A * R,) arrays (each set repeated
     for its R replicas); the others stay scalars, shared by the whole batch (so K, K^-1 are

@@ -28,7 +28,6 @@ __all__ = ["Params", "RunSpec", "REFERENCE", "validate_finite", "check_real", "c
            "dt_stability_limit", "imex_stability_limit", "V_CATCH", "THETA_CATCH"]
 
 
-
 def _concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
@@ -165,8 +164,6 @@ def _rad(x):
 
 REFERENCE = dict(N=50, phi=24.0, phi_s=40.0, rho=1.0, J=0.5)
 """The paper's reference case (angles in degrees)."""
-
-
 
 
 Start = Literal["random", "rest"]

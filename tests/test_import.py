@@ -16,7 +16,6 @@ def test_import_changes_no_jax_flag():
     assert backend == "cpu"
 
 
-
 def test_diffrax_is_imported_only_when_its_solvers_are_asked_for():
     """Importing granjax and the CLI (the stick-slip path) does not import diffrax (~0.6 s of a
     CLI process); asking for the naive method's solver class does (its first step does that)."""

@@ -46,7 +46,6 @@ def dt_stability_limit(params, omega_scale: float = 1.0) -> float:
     return limit
 
 
-
 def imex_stability_limit(params) -> float:
     """Estimated largest stable step of ``granjax.integrators.imex`` (friction implicit):
     1.2 / sqrt(lambda_max) of K^-1 W, below the 1.52-1.72 / sqrt(lambda_max) measured from a

@@ -67,11 +67,6 @@ __all__ = ["init_state", "advance", "refresh", "settle", "iterate", "acceleratio
            "violation", "rank_one", "SLIP_MARGIN", "MAX_ITER_PER_STEP", "THETA_CATCH", "V_CATCH"]
 
 
-
-
-
-
-
 # ---------------------------------------------------------------- right-hand side
 
 def acceleration(sys: System, P, theta, omega):
@@ -105,29 +100,8 @@ def reaction(sys: System, acc, held):
     return jnp.where(held, (sys.K @ acc) / sys.W, 0.0)
 
 
-# ---------------------------------------------------------------- interpolants
-
-
-
-
-
-
-
-
-
-
-
-
-
-# ---------------------------------------------------------------- held-set updates
-
-
-
-
-
-
-
-
+# ---------------------------------------------------------------- held-set updates (the
+# interpolants and the event search are in events.py)
 
 def rank_one(P, a, b, zero):
     """P + a b^T with the rows and columns of ``zero`` set to exactly 0 (one pass over P).

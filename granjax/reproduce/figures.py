@@ -319,7 +319,6 @@ def metastable_numbers(phis, hops_last, ramp_d: dict) -> dict:
                 ramp=ramp_reading(ramp_d), ramp_plateaus=plats)
 
 
-
 def _window_errors(arrays, table, tag, x, keys=("H_b", "H_s", "Gamma_b", "Gamma_s")):
     """The error bars of a ramp's windows (``granjax.fits.window_err``: the scatter of
     neighbouring windows about their local trend; a window holds one average, no batches) of
