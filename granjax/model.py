@@ -57,7 +57,7 @@ def alternating(N: int, dtype=None) -> jax.Array:
     return jnp.where(jnp.arange(1, N + 1) % 2 == 0, 1.0, -1.0).astype(dtype or jnp.result_type(float))
 
 
-def chain_matrix(N: int, J) -> jax.Array:
+def chain_matrix(N: int, J, xp=jnp) -> jax.Array:
     """K[n, i] = (1 + (-1)^(i+n) J) (N + 1 - max(i, n)): the constant inertia of Eq. (7).
 
     The inertia matrix of Eq. (7) with row n multiplied by W_n = N + 1 - n; symmetric positive
@@ -67,12 +67,15 @@ def chain_matrix(N: int, J) -> jax.Array:
         N: number of layers (Python int, static: it fixes the shape).
         J: moment of inertia of a grain about its diameter, units m d^2; a scalar, may be traced
             (K is differentiable in J).
+        xp: the array module, ``jax.numpy`` (default) or ``numpy`` (host-side checks: float64,
+            nothing traced or compiled; the same numbers in float64, the entries being exact
+            products of small integers and 1 +- J).
     Returns:
         (N, N) float array (units m d^2, like J); row and column 0 belong to layer 1 (the bottom).
     """
-    n = jnp.arange(1, N + 1)
-    sign = jnp.where((n[:, None] + n[None, :]) % 2 == 0, 1.0, -1.0)
-    depth = (N + 1 - jnp.maximum(n[:, None], n[None, :])).astype(jnp.result_type(float))
+    n = xp.arange(1, N + 1)
+    sign = xp.where((n[:, None] + n[None, :]) % 2 == 0, 1.0, -1.0)
+    depth = (N + 1 - xp.maximum(n[:, None], n[None, :])).astype(xp.result_type(float))
     return (1.0 + sign * J) * depth
 
 
@@ -245,7 +248,9 @@ def trap_bounds(phi, phi_s):
 def lambda_max(N: int, J) -> float:
     """Largest eigenvalue of K^-1 W (concrete; used for the stability estimate).
 
-    Computed in numpy float64 (dense inverse and eigvalsh, O(N^3)), outside of any trace.
+    Computed in numpy float64 (K itself too: nothing is compiled, where 15 eager JAX operations
+    cost ~0.5 s of compilation in a fresh process; dense inverse and eigvalsh, O(N^3)), outside
+    of any trace.
 
     Args:
         N: number of layers (Python int).
@@ -257,7 +262,7 @@ def lambda_max(N: int, J) -> float:
         TypeError: (``jax.errors.ConcretizationTypeError``) when ``J`` is a tracer, e.g. under
             ``jit`` or ``grad``.
     """
-    K = np.asarray(chain_matrix(N, float(J)), dtype=np.float64)
+    K = chain_matrix(N, float(J), xp=np)
     W = np.arange(N, 0, -1, dtype=np.float64)
     # K^-1 W is similar to W^1/2 K^-1 W^1/2 (symmetric): use eigvalsh.
     Ws = np.sqrt(W)

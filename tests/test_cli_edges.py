@@ -152,10 +152,10 @@ def _jax_log(line: str) -> bool:
                              "Not writing persistent cache entry", "Writing ")) or "jax._src" in line)
 
 
-def refused(call: Call, *, words=(), flag=None, code=2, strict=True):
+def refused(call: Call, *, words=(), flag=None, code=2):
     """A refusal: the exit code, nothing on stdout, one granjax line, no traceback, no
-    compilation (``strict``: not even of a one-operation helper; else none of the run's
-    programs: in this process none is even called), quick."""
+    compilation (not even of a one-operation helper; in this process no run program is even
+    called), quick."""
     rc, out, lines, err = call.rc, call.out, call.lines, call.err
     assert rc == code, err
     assert not out
@@ -166,11 +166,7 @@ def refused(call: Call, *, words=(), flag=None, code=2, strict=True):
         assert w in lines[0], lines[0]
     if flag:
         assert flag in lines[0], lines[0]
-    compiled = call.compiled
-    if not strict:  # the stability check converts a few scalars (tiny jit(...) helpers); the
-        # run's programs are named after their functions, or jit(flat) through the store
-        compiled = [ln for ln in compiled if any(w in ln for w in ("batch", "pile", "flat"))]
-    assert not compiled, f"refused only after compiling: {compiled[:2]}"
+    assert not call.compiled, f"refused only after compiling: {call.compiled[:2]}"
     most = REFUSAL_CPU_S if call.process else REFUSAL_HERE_CPU_S
     assert call.cpu_s < most, f"a refusal took {call.cpu_s:.1f} s of CPU"
     return lines[0]
@@ -318,9 +314,10 @@ def test_no_abbreviations():
 def test_bad_value_and_unknown_command():
     refused(granjax("simulate", "--N", "0"), flag="(--N)", words=("N = 0",))
     refused(granjax("simulate", "--N", "x"), words=("--N",))
+    # the stability estimate is numpy on the host: nothing compiled (before, its chain matrix
+    # was 15 eager JAX operations, each compiled)
     refused(granjax("simulate", "--N", "3", "--dt", "5", process=True), flag="(--dt)",
-            words=("stability limit",),
-            strict=False)
+            words=("stability limit",))
     refused(granjax("bogus", process=True), words=("invalid choice",))
 
 
