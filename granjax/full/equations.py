@@ -66,49 +66,54 @@ __all__ = [
 
 # ============================================================================ inertia
 
-def depth(N: int, dtype=None) -> jax.Array:
+def depth(N: int, dtype=None, xp=jnp) -> jax.Array:
     """alpha_ij = N + 1 - max(i, j) (= L^T L, L the lower-triangular matrix of ones).
 
     Args:
         N: number of layers.
-        dtype: the array's dtype (default: JAX's default float).
+        dtype: the array's dtype (default: the array module's default float).
+        xp: the array module, ``jax.numpy`` (default) or ``numpy`` (host-side estimates).
     Returns:
         (N, N) matrix alpha.
     """
-    return model.chain_matrix(N, 0.0).astype(dtype or jnp.result_type(float))
+    return model.chain_matrix(N, 0.0, xp=xp).astype(dtype or xp.result_type(float))
 
 
-def _spin_part(N: int, J, dtype):
+def _spin_part(N: int, J, dtype, xp=jnp):
     """J (-1)^(i+j) alpha_ij = K - alpha (configuration independent)."""
-    return model.chain_matrix(N, J).astype(dtype) - depth(N, dtype)
+    return model.chain_matrix(N, J, xp=xp).astype(dtype) - depth(N, dtype, xp)
 
 
-def cross_inertia(theta_rows, theta_cols, J) -> jax.Array:
+def cross_inertia(theta_rows, theta_cols, J, xp=jnp) -> jax.Array:
     """X_ni = alpha_ni [cos(theta_rows_n - theta_cols_i) + (-1)^(n+i) J] = A(rows)^T A(cols),
     A the (3N x N) Jacobian of the grains' velocities and scaled spins.
 
     Args:
         theta_rows, theta_cols: (N,) angles (rad) of the two chains.
         J: the grains' reduced moment of inertia (dimensionless).
+        xp: the array module, ``jax.numpy`` (default) or ``numpy`` (host-side estimates:
+            nothing compiled; cos and sin then numpy's, which may differ from XLA's in the last
+            bit).
     Returns:
         (N, N) matrix X (m d^2).
     """
     N, dtype = theta_rows.shape[-1], theta_rows.dtype
-    cr, sr, cc, sc = jnp.cos(theta_rows), jnp.sin(theta_rows), jnp.cos(theta_cols), jnp.sin(theta_cols)
-    proj = jnp.outer(cr, cc) + jnp.outer(sr, sc)
-    return depth(N, dtype) * proj + _spin_part(N, J, dtype)
+    cr, sr, cc, sc = xp.cos(theta_rows), xp.sin(theta_rows), xp.cos(theta_cols), xp.sin(theta_cols)
+    proj = xp.outer(cr, cc) + xp.outer(sr, sc)
+    return depth(N, dtype, xp) * proj + _spin_part(N, J, dtype, xp)
 
 
-def inertia(theta, J) -> jax.Array:
+def inertia(theta, J, xp=jnp) -> jax.Array:
     """M(theta) of Eq. (3): symmetric positive definite, = K of Eq. (7) when all theta_i agree.
 
     Args:
         theta: (N,) angles, rad.
         J: reduced moment of inertia.
+        xp: the array module, ``jax.numpy`` (default) or ``numpy`` (``cross_inertia``).
     Returns:
         (N, N) matrix M (m d^2).
     """
-    return cross_inertia(theta, theta, J)
+    return cross_inertia(theta, theta, J, xp)
 
 
 def _depth_matvec(u) -> jax.Array:

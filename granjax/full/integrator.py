@@ -362,7 +362,7 @@ def dt_limit_full(params) -> float:
     W = np.arange(N, 0, -1, dtype=float)
     lam = 0.0
     for th in (np.zeros(N), phi_s * np.where(np.arange(N) % 2 == 0, -1.0, 1.0)):
-        M = np.asarray(inertia(jnp.asarray(th, jnp.float64), J), dtype=float)
+        M = inertia(th, J, xp=np)  # numpy on the host: nothing compiled (was ~20 eager ops)
         Ws = np.sqrt(W)
         lam = max(lam, float(np.linalg.eigvalsh(Ws[:, None] * np.linalg.inv(M) * Ws[None, :]).max()))
     return 0.9 * 2.83 / math.sqrt(lam)
