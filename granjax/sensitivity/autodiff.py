@@ -54,6 +54,7 @@ of observables, parameters and units is ``granjax.sensitivity.table``.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 
@@ -596,12 +597,19 @@ def one_grain_jacobian(params: Params, run: RunSpec, key=None, *, mode: str = "f
 def _chain(observable, v, dv):
     """(observable of the N = 1 profile (v,), its derivative) from v and dv/dp, by the chain
     rule (``jax.jvp``); v, dv scalars or (R,) arrays (per replica)."""
-    f = lambda x: observable_of(observable, jnp.reshape(x, (1,)))
-    g = lambda x, dx: jax.jvp(f, (x,), (dx,))
     v = jnp.asarray(v, jnp.result_type(float))
     dv = jnp.broadcast_to(jnp.asarray(dv, v.dtype), v.shape)
-    val, d = g(v, dv) if v.ndim == 0 else jax.vmap(g)(v, dv)
+    val, d = _chain_jvp(observable, v, dv)
     return np.asarray(val), np.asarray(d)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _chain_jvp(observable, v, dv):
+    # one small program per observable and shape: run eagerly, the jvp's ~15 operations were
+    # each compiled on a process's first gradient (~0.5 s)
+    f = lambda x: observable_of(observable, jnp.reshape(x, (1,)))
+    g = lambda x, dx: jax.jvp(f, (x,), (dx,))
+    return g(v, dv) if v.ndim == 0 else jax.vmap(g)(v, dv)
 
 
 def _periodic(params, run, observable, wrt, mode, key, checkpoints):
