@@ -393,16 +393,22 @@ def test_ctrl_c_during_a_resumable_sweep_then_resume(tmp_path):
             if time.perf_counter() - t0 > 240:
                 pytest.fail("no checkpoint after 240 s")
             time.sleep(0.05)
-        if p.poll() is not None:
-            pytest.skip("the sweep finished before it could be interrupted")
+        if p.poll() is not None:  # ended before its first checkpoint: it must have finished
+            out, err = p.communicate()
+            assert p.returncode == 0, err
+            pytest.skip(f"the sweep finished before it could be interrupted "
+                        f"({time.perf_counter() - t0:.1f} s)")
+        t_sig = time.perf_counter()
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=120)
     finally:
         if p.poll() is None:
             p.kill()
             p.communicate()
-    if p.returncode == 0:
-        pytest.skip("the sweep finished before the interrupt arrived")
+    if p.returncode == 0:  # the skip says when, so that a CI log shows why
+        pytest.skip(f"the sweep finished before the interrupt arrived (first checkpoint after "
+                    f"{t_sig - t0:.1f} s, exit {time.perf_counter() - t_sig:.1f} s after the "
+                    f"signal)")
     assert p.returncode == 130, err
     hint = f"granjax: interrupted; rerun the same command with --resume {ck} to continue"
     lines = [ln for ln in err.splitlines() if ln.strip()]
