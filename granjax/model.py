@@ -57,7 +57,7 @@ def alternating(N: int, dtype=None) -> jax.Array:
     return jnp.where(jnp.arange(1, N + 1) % 2 == 0, 1.0, -1.0).astype(dtype or jnp.result_type(float))
 
 
-def chain_matrix(N: int, J, xp=jnp) -> jax.Array:
+def chain_matrix(N: int, J, xp=jnp) -> jax.Array | np.ndarray:
     """K[n, i] = (1 + (-1)^(i+n) J) (N + 1 - max(i, n)): the constant inertia of Eq. (7).
 
     The inertia matrix of Eq. (7) with row n multiplied by W_n = N + 1 - n; symmetric positive

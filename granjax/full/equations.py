@@ -66,7 +66,7 @@ __all__ = [
 
 # ============================================================================ inertia
 
-def depth(N: int, dtype=None, xp=jnp) -> jax.Array:
+def depth(N: int, dtype=None, xp=jnp) -> jax.Array | np.ndarray:
     """alpha_ij = N + 1 - max(i, j) (= L^T L, L the lower-triangular matrix of ones).
 
     Args:
@@ -84,7 +84,7 @@ def _spin_part(N: int, J, dtype, xp=jnp):
     return model.chain_matrix(N, J, xp=xp).astype(dtype) - depth(N, dtype, xp)
 
 
-def cross_inertia(theta_rows, theta_cols, J, xp=jnp) -> jax.Array:
+def cross_inertia(theta_rows, theta_cols, J, xp=jnp) -> jax.Array | np.ndarray:
     """X_ni = alpha_ni [cos(theta_rows_n - theta_cols_i) + (-1)^(n+i) J] = A(rows)^T A(cols),
     A the (3N x N) Jacobian of the grains' velocities and scaled spins.
 
@@ -103,7 +103,7 @@ def cross_inertia(theta_rows, theta_cols, J, xp=jnp) -> jax.Array:
     return depth(N, dtype, xp) * proj + _spin_part(N, J, dtype, xp)
 
 
-def inertia(theta, J, xp=jnp) -> jax.Array:
+def inertia(theta, J, xp=jnp) -> jax.Array | np.ndarray:
     """M(theta) of Eq. (3): symmetric positive definite, = K of Eq. (7) when all theta_i agree.
 
     Args:
