@@ -192,12 +192,14 @@ def _environment() -> str:
     out again only when the configuration changed since the last call (a call of a stored
     program costs ~0.1 ms more than the plain one, not 0.3: measured)."""
     values = jax.config.values
-    if values != _env_last[0]:  # filtered only when something changed: this runs every call
+    last = _env_last[:]  # this call's copy: another thread may replace the shared one meanwhile
+    if values != last[0]:  # filtered only when something changed: this runs every call
         config = repr(sorted((k, repr(v)) for k, v in program_config().items()))
         dev = jax.devices()[0]
-        _env_last[:] = [values, f"{config}\n{dev.platform}\n{getattr(dev, 'device_kind', '')}\n"
-                                f"{jax.device_count()}\n{jax.process_count()}"]
-    return f"{_env_last[1]}\n{os.environ.get('XLA_FLAGS', '')}"
+        last = [values, f"{config}\n{dev.platform}\n{getattr(dev, 'device_kind', '')}\n"
+                        f"{jax.device_count()}\n{jax.process_count()}"]
+        _env_last[:] = last
+    return f"{last[1]}\n{os.environ.get('XLA_FLAGS', '')}"
 
 
 def _is_plain(arrays) -> bool:
