@@ -32,7 +32,7 @@ def _batch(start="random", phis=PHIS, n_warm=150):
     st = jax.jit(jax.vmap(init, in_axes=(axes, 0)))(params, keys)
     if n_warm:  # the branching program of the comparisons below: no program of its own
         st = _one_at_a_time(gj.StickSlip(), params, st, n_warm)
-    return params, axes, st
+    return params, st
 
 
 # The step count is a traced argument: one program per integrator and batch shape serves every
@@ -64,7 +64,7 @@ def _one_at_a_time(integ, params, st, n):
 
 @pytest.fixture(scope="module")
 def flowing():
-    params, axes, st = _batch()
+    params, st = _batch()
     n = 200  # 2 time units: chaos has not yet amplified round-off beyond 1e-12
     masked = _vmapped(gj.StickSlip(masked=True), params, st, n)
     branch = _one_at_a_time(gj.StickSlip(), params, st, n)
@@ -93,7 +93,7 @@ def test_members_reach_their_targets_at_different_iterations(flowing):
 
 def test_masked_keeps_rest_bit_exactly():
     # five angles below phi_s as the flowing batch has: the same masked program
-    params, axes, st = _batch(start="rest", phis=[5.0, 9.0, 12.0, 15.0, 18.0], n_warm=0)
+    params, st = _batch(start="rest", phis=[5.0, 9.0, 12.0, 15.0, 18.0], n_warm=0)
     out = _vmapped(gj.StickSlip(masked=True), params, st, 300)
     phi_s = float(gj.Params.from_degrees(N=N).phi_s)
     assert np.all(np.asarray(out.theta) == np.float64(-phi_s) * np.ones(1))

@@ -2,6 +2,8 @@
 differentiated by the implicit function theorem) and agree with finite differences over a
 short horizon (before chaos amplifies everything)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -16,7 +18,7 @@ SHORT = RunSpec(dt=0.01, t_transient=0.0, t_average=5.0, batches=1)  # 5 chunks 
 @pytest.mark.parametrize("batching", ["vmap", "map"])
 @pytest.mark.parametrize("method", ["stickslip", "naive"])
 def test_vmapped_sweep_equals_one_at_a_time(method, batching):
-    run = eqx_replace(SHORT, method=method, batching=batching)
+    run = dataclasses.replace(SHORT, method=method, batching=batching)
     phis = [18.0, 24.0, 30.0]
     batch, _, _ = sweep(Params.from_degrees(N=6), phis, run)
     for phi, rb in zip(phis, batch):
@@ -25,12 +27,6 @@ def test_vmapped_sweep_equals_one_at_a_time(method, batching):
         np.testing.assert_allclose(rb.raw["omega"], r1.raw["omega"], rtol=0, atol=1e-12)
         np.testing.assert_allclose(rb["v_mean"], r1["v_mean"], rtol=1e-12, atol=1e-12)
         assert rb.raw["k1"].tolist() == r1.raw["k1"].tolist()
-
-
-def eqx_replace(run, **kw):
-    fields = {f: getattr(run, f) for f in run.__dataclass_fields__}
-    fields.update(kw)
-    return RunSpec(**fields)
 
 
 def _displacement_sum(phi, rho, kind):
